@@ -416,6 +416,7 @@ _COMMAND_MODULES = (
     "tlcbench.bench.cli_list",
     "tlcbench.bench.cli_reports",
     "tlcbench.bench.cli_policies",
+    "tlcbench.bench.cli_perf",
     "tlcbench.bench.cli_perturbations",
 )
 _register_command_groups()

@@ -1,22 +1,17 @@
-"""`tlcbench gallery` (what a policy sees under each perturbation) and `tlcbench perf` (what the perturbations cost).
+"""`tlcbench gallery`: what a policy sees under each perturbation (their cost: `tlcbench perf`, bench/cli_perf.py).
 
 tlcbench gallery --suite libero_spatial --task 0 --perturb camera,noise --out gallery.png
-tlcbench perf --frames 50
 """
 
 from __future__ import annotations
 
-import statistics
 import textwrap
-import time
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
 __all__ = ["register"]
-
-BUDGET_MS = 5.0  # per 224x224 frame, for perturbations that run every step
 
 
 def _fail(message: str) -> None:
@@ -123,64 +118,5 @@ def gallery(
     typer.echo(f"gallery: {out} ({len(rows) - 1} perturbations x {len(level_set)} levels)")
 
 
-def _observation_costs(frames: int, size: int) -> list[tuple[str, int, float]]:
-    """Median ms per frame of every observation perturbation's transform, on a real rendered LIBERO frame."""
-    import numpy as np
-
-    from tlcbench.bench.perturbing import group_members
-    from tlcbench.bench.registry import PERTURBATIONS
-    from tlcbench.bench.suites.libero import LiberoTaskEnv
-    from tlcbench.perturbations.base import ObservationEdit
-
-    env = LiberoTaskEnv("libero_spatial", 0, image_size=size)
-    try:
-        obs, _ = env.reset(seed=0, options={"init_state": 0, "render": True})
-    finally:
-        env.close()
-    image = obs["pixels"]["image"]
-    costs = []
-    for names in group_members().values():
-        for name in names:
-            cls = PERTURBATIONS.get(name)
-            if not issubclass(cls, ObservationEdit):
-                continue
-            for level in cls.levels:
-                edit = cls(env, cls.draw(np.random.default_rng(level), level))
-                edit.start_episode()
-                times = []
-                for _ in range(frames):
-                    start = time.perf_counter()
-                    edit.transform(image, "image")
-                    times.append((time.perf_counter() - start) * 1000)
-                costs.append((name, level, statistics.median(times)))
-    return costs
-
-
-def perf(
-    frames: Annotated[int, typer.Option(help="Frames timed per perturbation and level.")] = 50,
-    size: Annotated[int, typer.Option(help="Frame size in pixels.")] = 224,
-) -> None:
-    """Measure, on this machine, the per-frame cost of every per-step (observation) perturbation."""
-    import os
-
-    from rich.console import Console
-    from rich.table import Table
-
-    if frames < 1:
-        _fail(f"--frames must be at least 1, got {frames}")
-    costs = _observation_costs(frames, size)
-    table = Table(title=f"observation perturbations: median ms per {size}x{size} frame over {frames} frames")
-    for column in ("perturbation", "level", "ms/frame", f"within {BUDGET_MS:g} ms"):
-        table.add_column(column)
-    for name, level, ms in costs:
-        table.add_row(name, str(level), f"{ms:.2f}", "yes" if ms <= BUDGET_MS else "NO")
-    console = Console()
-    console.print(table)
-    worst = max(costs, key=lambda c: c[2]) if costs else None
-    if worst:
-        console.print(f"slowest: {worst[0]} level {worst[1]} at {worst[2]:.2f} ms ({os.cpu_count()} CPUs)")
-
-
 def register(app: typer.Typer) -> None:
     app.command(no_args_is_help=True)(gallery)
-    app.command()(perf)

@@ -9,6 +9,9 @@ and never as a policy failure::
 
 `sim_s` is time spent in the env (reset and steps), `policy_s` time spent in the policy (reset and act),
 `wall_s` the whole episode.
+
+Cameras render only the frames the policy will read (`policy.needs_frame`); `eager=True` renders every step, which
+gives the same inputs, actions and outcome (tests/bench/test_lazy_rendering.py) at several times the cost.
 """
 
 from __future__ import annotations
@@ -114,6 +117,8 @@ def run_episode(
     spec: EpisodeSpec,
     task: TaskInfo,
     should_stop: Callable[[], bool] | None = None,
+    *,
+    eager: bool = False,
 ) -> dict[str, Any]:
     """Run `spec` on `env` (built for its task) with `policy`; returns the episode record.
 
@@ -139,7 +144,7 @@ def run_episode(
         policy.reset(policy_seed, task)
         t1 = clock()
         obs, info = env.reset(
-            seed=spec.env_seed(), options={"init_state": spec.init_state, "render": policy.needs_frame(0)}
+            seed=spec.env_seed(), options={"init_state": spec.init_state, "render": eager or policy.needs_frame(0)}
         )
         t2 = clock()
         policy_s += t1 - t0
@@ -155,7 +160,7 @@ def run_episode(
             t1 = clock()
             if not np.isfinite(action).all():
                 raise NonFiniteActionError("non-finite action")
-            base.request_frame(policy.needs_frame(t + 1))
+            base.request_frame(eager or policy.needs_frame(t + 1))
             obs, _, terminated, truncated, info = env.step(action)
             t2 = clock()
             policy_s += t1 - t0

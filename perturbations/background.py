@@ -4,7 +4,7 @@ Each perturbation draws a pattern (solid, checker, stripes, noise, wood-like, ma
 writes it into `model.tex_data` at the texture's own size, and uploads it with `scene.upload_texture`. Severity sets
 how far from the original it goes: level 1 blends a low-contrast pattern a quarter of the way over the original
 texture (a mild tint), level 5 replaces it by a high-contrast pattern. Only the texels of the current episode's model
-change: a hard reset rebuilds the model from the asset files, so nothing leaks into the next episode::
+change, through `scene.texture_texels`: the suite puts the originals back before the next episode::
 
     params = TableTexture.draw(np.random.default_rng(0), level=5)  # {"pattern": "checker", "colors": ..., ...}
     env = TableTexture(LiberoTaskEnv("libero_goal", 0), params)
@@ -104,16 +104,17 @@ class SurfaceTexture(SceneEdit):
         rng = np.random.default_rng(int(self.params["seed"]))
         changed = []
         for tex in textures:
-            if tex not in shared and self._repaint(m, tex, rng):
+            if tex not in shared and self._repaint(scene, tex, rng):
                 scene.upload_texture(tex)
                 changed.append(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_TEXTURE, tex) or str(tex))
         return {"applied": bool(changed), "surface": surface, "textures": changed, "shared_skipped": len(shared)}
 
-    def _repaint(self, m: Any, tex: int, rng: np.random.Generator) -> bool:
+    def _repaint(self, scene: Scene, tex: int, rng: np.random.Generator) -> bool:
+        m = scene.model
         w, h, nc = int(m.tex_width[tex]), int(m.tex_height[tex]), int(m.tex_nchannel[tex])
         if nc < 3 or m.tex_type[tex] == mujoco.mjtTexture.mjTEXTURE_SKYBOX:
             return False
-        texels = m.tex_data[m.tex_adr[tex] : m.tex_adr[tex] + w * h * nc].reshape(h, w, nc)
+        texels = scene.texture_texels(tex)
         # A cube texture given as six stacked faces gets the same face six times; otherwise one image.
         faces = 6 if m.tex_type[tex] == mujoco.mjtTexture.mjTEXTURE_CUBE and h == 6 * w else 1
         face_h = h // faces

@@ -10,7 +10,8 @@ applying a stored parameter dict again reproduces the episode exactly::
 
 Three kinds act through three doors only:
 - `SceneEdit` changes the simulation through the Scene handle, after the init state is set and before the settle
-  steps, on every reset (a hard reset rebuilds the model, so edits never leak into the next episode);
+  steps, on every reset (the suite rebuilds the model or restores its parameters before the next episode, so edits
+  never leak; an edit the suite can't undo, such as new geometry, sets `needs_rebuild`);
 - `ObservationEdit` transforms the rendered camera images (only frames that were rendered);
 - `InstructionEdit` rewrites the instruction the policy is given (`info["instruction"]`).
 """
@@ -74,6 +75,10 @@ class Perturbation(gym.Wrapper):
 class SceneEdit(Perturbation):
     """Edits the simulation once per reset, through the Scene handle."""
 
+    # True for edits a restore of the model's parameters can't undo (meshes, added bodies): the scene is then
+    # recompiled before this episode, and so before the next one too.
+    needs_rebuild: ClassVar[bool] = False
+
     def apply(self, scene: Scene) -> dict[str, Any]:
         """Apply `self.params` to the live scene; returns measurements worth recording (may be empty)."""
         raise NotImplementedError
@@ -84,6 +89,7 @@ class SceneEdit(Perturbation):
         measured: dict[str, Any] = {}
         hooks.append(lambda scene: measured.update(self.apply(scene) or {}))
         options["scene_hooks"] = hooks
+        options["rebuild"] = bool(options.get("rebuild", False)) or self.needs_rebuild
         obs, info = self.env.reset(seed=seed, options=options)
         self.after_settle(self.env.unwrapped, measured)
         info = dict(info)

@@ -88,7 +88,7 @@ class Lighting(SceneEdit):
 
     def apply(self, scene: Scene) -> dict[str, Any]:
         p = self.params
-        m = scene.model  # the current episode's model: a hard reset rebuilt it, so edits never accumulate
+        m = scene.model  # the current episode's model: the suite restored it, so edits never accumulate
         azimuth = np.deg2rad(p["tilt_azimuth_deg"])
         # Tipping towards azimuth a = rotating about the horizontal axis perpendicular to it.
         tilt = _rotation(np.array([-np.sin(azimuth), np.cos(azimuth), 0.0]), np.deg2rad(p["tilt_deg"]))

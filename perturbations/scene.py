@@ -50,7 +50,11 @@ class PlacementRegion:
 
 @runtime_checkable
 class Scene(Protocol):
-    """Live handles on the current simulation. Never cache them across resets: a hard reset rebuilds the sim."""
+    """Live handles on the current simulation. Never cache them across resets: a hard reset rebuilds the sim.
+
+    Model edits need no undo of their own: a suite either rebuilds the model or restores its parameters before the
+    next episode (textures excepted: see `texture_texels`). Mesh and collision geometry are not restored: a
+    perturbation that edits them sets `needs_rebuild` (see perturbations.base.SceneEdit)."""
 
     @property
     def model(self) -> Any:
@@ -80,6 +84,12 @@ class Scene(Protocol):
 
     def resync_controller(self, joint_qpos: np.ndarray) -> None:
         """Make the controller hold `joint_qpos` as its new rest pose (after editing the arm joints)."""
+
+    def texture_texels(self, texture_id: int) -> np.ndarray:
+        """The writable (height, width, channels) texels of a texture in `model.tex_data`.
+
+        Edit texels only through this view: a suite that reuses its compiled scene between episodes keeps the
+        originals and puts them back before the next episode (direct writes to `tex_data` would leak)."""
 
     def upload_texture(self, texture_id: int) -> None:
         """Push edited texels of `model.tex_data` to the GL context (no-op when nothing renders)."""

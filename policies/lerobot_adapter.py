@@ -123,6 +123,12 @@ class LeRobotPolicy:
         policy.to(config.device)
         return cls.from_policy(policy, pre, post)
 
+    def save_pretrained(self, folder: Path) -> Path:
+        """Write the policy and its processors as a LeRobot `pretrained_model` folder (what `checkpoint` loads)."""
+        for part in (self.policy, self.preprocessor, self.postprocessor):
+            part.save_pretrained(folder)
+        return folder
+
     def _check_type(self, policy_type: str, folder: Path | None) -> None:
         where = f"checkpoint {folder}" if folder is not None else "the policy"
         if self.policy_type is not None and policy_type != self.policy_type:

@@ -4,6 +4,10 @@ Each task is a gymnasium env (`LiberoTaskEnv`): 50 fixed init states, 10 no-op s
 success from the task's own BDDL goal check. Cameras render only when the rollout asks for the next frame
 (`request_frame`), through a gate on robosuite's camera sensors, so the frames a policy sees are bit-identical to eager
 rendering while the frames nobody looks at cost nothing.
+
+Episodes of one task reuse the compiled scene (a soft reset, ~0.05 s instead of a 2-3 s recompile that also leaks
+~30 MB of GL memory): the model parameters saved after the last hard reset are written back and edited textures
+restored first, so an episode starts exactly as it would after a hard reset (tests/bench/test_soft_reset.py).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import gymnasium as gym
 import numpy as np
 
 from tlcbench.bench.suites.libero_state import privileged_state
+from tlcbench.bench.suites.model_snapshot import ModelSnapshot, TextureJournal
 from tlcbench.perturbations.scene import PlacementRegion, collision_geoms_by_root
 from tlcbench.policies.base import TaskInfo
 
@@ -120,6 +125,28 @@ LiberoPaper = LiberoSuite(
 )
 
 
+def control_env(suite: str, task_id: int, cameras: tuple[str, ...], image_size: int) -> Any:
+    """LIBERO's own env of a task (`ControlEnv`), rendering `cameras` on every step (none: no renderer at all)."""
+    _quiet_imports()
+    from libero.libero import get_libero_path
+    from libero.libero.envs.env_wrapper import ControlEnv
+
+    task = _libero_benchmark(suite).get_task(task_id)
+    return ControlEnv(
+        bddl_file_name=bddl_path(task, get_libero_path("bddl_files")),
+        use_camera_obs=bool(cameras),
+        has_offscreen_renderer=bool(cameras),
+        camera_names=list(cameras) or ["agentview"],
+        camera_heights=image_size,
+        camera_widths=image_size,
+    )
+
+
+def init_states(suite: str, task_id: int) -> np.ndarray:
+    """The task's 50 fixed init states, as LIBERO ships them."""
+    return _libero_benchmark(suite).get_task_init_states(task_id)
+
+
 class SimulationUnstableError(RuntimeError):
     """The physics diverged (NaN or huge accelerations): the episode can't be trusted."""
 
@@ -129,8 +156,10 @@ class LiberoTaskEnv(gym.Env):
 
     reset(seed=S, options={"init_state": i, "scene_hooks": [...]}) seeds LIBERO's global-random fixture placement from
     S, sets init state i, runs the scene hooks (scene perturbations), then the settle steps; info["instruction"] is
-    the instruction for the policy (language perturbations rewrite it). `request_frame(True)` before a step makes the
-    observation after it carry `pixels`; otherwise no camera is rendered and `pixels` is absent.
+    the instruction for the policy (language perturbations rewrite it). The scene is recompiled on the first reset,
+    when `options["rebuild"]` asks for it, or always with `reuse_scene=False`; info["reset"] says which it was.
+    `request_frame(True)` before a step makes the observation after it carry `pixels`; otherwise no camera is
+    rendered and `pixels` is absent.
 
     >>> env = LiberoTaskEnv("libero_object", 0, cameras=())  # doctest: +SKIP
     >>> obs, info = env.reset(seed=0, options={"init_state": 3})  # doctest: +SKIP
@@ -148,6 +177,7 @@ class LiberoTaskEnv(gym.Env):
         privileged: bool = False,
         settle_steps: int = SETTLE_STEPS,
         max_steps: int | None = None,
+        reuse_scene: bool = True,
     ) -> None:
         unknown = [c for c in cameras if c not in CAMERA_KEYS]
         if unknown:
@@ -160,12 +190,16 @@ class LiberoTaskEnv(gym.Env):
         self.privileged = privileged
         self.settle_steps = settle_steps
         self.max_steps = max_steps if max_steps is not None else MAX_STEPS[suite]
+        self.reuse_scene = reuse_scene
         self._env: Any = None  # built lazily, inside the worker process that uses it
         self._init_states: np.ndarray | None = None
         self._render_next = False
         self._reset_hooks: list[Callable[[LiberoTaskEnv], None]] = []
         self._steps = 0
         self._body_geoms: dict[str, np.ndarray] = {}
+        self._pristine: ModelSnapshot | None = None  # the model's parameters after the last hard reset
+        self._textures = TextureJournal()
+        self._rebuild_next = False
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(7,), dtype=np.float32)
         self.observation_space = self._observation_space()
 
@@ -178,11 +212,20 @@ class LiberoTaskEnv(gym.Env):
         if not 0 <= init_state < N_INIT_STATES:
             raise ValueError(f"init_state must be in 0..{N_INIT_STATES - 1}, got {init_state}")
         self._ensure_env()
+        rebuild = bool(options.get("rebuild", False))
+        # An episode that asked for a rebuild may leave edits a restore can't undo: the next one rebuilds too.
+        hard = not self.reuse_scene or self._pristine is None or rebuild or self._rebuild_next
+        self._rebuild_next = rebuild
+        if not hard:
+            self._undo_scene_edits()
         if seed is not None:
             # LIBERO re-places fixtures from the GLOBAL np.random on every reset; init states don't store them.
             np.random.seed(seed % 2**32)
         self._render_next = False
-        self._reset_inner()
+        self._reset_inner(hard)
+        if hard:
+            self._pristine = ModelSnapshot(self.model)
+            self._textures.forget()
         # The gripper integrates its commands into `current_action`, which survives every reset (hard ones too):
         # without this an episode would start from where the previous one left the gripper.
         for robot in self._env.env.robots:
@@ -203,7 +246,11 @@ class LiberoTaskEnv(gym.Env):
             raw = self._env.env._get_observations(force_update=True)
         self._render_next = False
         self._steps = 0
-        info = {"is_success": bool(self._env.check_success()), "instruction": self.task.instruction}
+        info = {
+            "is_success": bool(self._env.check_success()),
+            "instruction": self.task.instruction,
+            "reset": "hard" if hard else "soft",
+        }
         return self._format(raw, render_first), info
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
@@ -243,8 +290,10 @@ class LiberoTaskEnv(gym.Env):
 
     def close(self) -> None:
         if self._env is not None:
+            self._make_gl_current()  # robosuite frees the renderer's GL objects in whichever context is current
             self._env.close()
             self._env = None
+            self._pristine = None
 
     # -- Scene handle --
 
@@ -306,14 +355,16 @@ class LiberoTaskEnv(gym.Env):
         # Without this the OSC nullspace term pulls the joints back to the old rest pose.
         robot.controller.update_initial_joints(np.asarray(joint_qpos, dtype=float))
 
+    def texture_texels(self, texture_id: int) -> np.ndarray:
+        """Writable texels of a texture; the originals are kept and put back before the next episode."""
+        return self._textures.edit(self.model, texture_id)
+
     def upload_texture(self, texture_id: int) -> None:
         import mujoco
 
-        ctx = getattr(self.sim, "_render_context_offscreen", None)
-        if ctx is None:
-            return
-        ctx.gl_ctx.make_current()
-        mujoco.mjr_uploadTexture(self.model, ctx.con, texture_id)
+        ctx = self._make_gl_current()
+        if ctx is not None:
+            mujoco.mjr_uploadTexture(self.model, ctx.con, texture_id)
 
     def end_effector_pos(self) -> np.ndarray:
         return np.array(self.sim.data.site_xpos[self._env.env.robots[0].eef_site_id])
@@ -323,39 +374,48 @@ class LiberoTaskEnv(gym.Env):
     def _ensure_env(self) -> None:
         if self._env is not None:
             return
-        _quiet_imports()
-        from libero.libero import get_libero_path
-        from libero.libero.envs.env_wrapper import ControlEnv
+        self._env = control_env(self.suite, self.task_id, self.cameras, self.image_size)
+        self._init_states = init_states(self.suite, self.task_id)
 
-        bench = _libero_benchmark(self.suite)
-        task = bench.get_task(self.task_id)
-        rendered = bool(self.cameras)
-        self._env = ControlEnv(
-            bddl_file_name=bddl_path(task, get_libero_path("bddl_files")),
-            use_camera_obs=rendered,
-            has_offscreen_renderer=rendered,
-            camera_names=list(self.cameras) or ["agentview"],
-            camera_heights=self.image_size,
-            camera_widths=self.image_size,
-        )
-        self._init_states = bench.get_task_init_states(self.task_id)
+    def _make_gl_current(self) -> Any:
+        """Make this env's GL context current; returns the render context (None when nothing renders).
 
-    def _reset_inner(self, attempts: int = 10) -> None:
+        robosuite renders into, and frees its renderer in, whichever context is current: with several envs in one
+        process (tests, `tlcbench perf`), another env's hard reset would otherwise delete this env's framebuffer
+        and textures, and this env would render black.
+        """
+        ctx = getattr(self._env.env.sim, "_render_context_offscreen", None) if self._env is not None else None
+        if ctx is not None:
+            ctx.gl_ctx.make_current()
+        return ctx
+
+    def _undo_scene_edits(self) -> None:
+        """Put the model back as the last hard reset left it: what the previous episode's perturbations wrote."""
+        assert self._pristine is not None
+        self._pristine.restore(self.model)
+        self._textures.undo(self.model, self.upload_texture)
+
+    def _reset_inner(self, hard: bool, attempts: int = 10) -> None:
         # ControlEnv.reset retries inside `finally: continue`, which swallows every exception (Ctrl-C included)
         # and loops forever: call robosuite's reset ourselves and retry only a failed object placement.
         from robosuite.utils.errors import RandomizationError
 
-        # LIBERO appends its drawer/stove state samplers on every model load and never drops the old ones, so
-        # each hard reset drew more random numbers than the last: the same seed gave a different scene depending
-        # on how many episodes the env had run. The load rebuilds the list; start it empty.
-        self._env.env.object_property_initializers.clear()
-        for _ in range(attempts - 1):
+        inner = self._env.env
+        inner.hard_reset = hard  # robosuite reads it on every reset: False keeps the compiled model and renderer
+        if hard:
+            self._make_gl_current()  # the renderer being replaced is freed in whichever GL context is current
+        for attempt in range(attempts):
+            if hard:
+                # LIBERO appends its drawer/stove state samplers on every model load and never drops the old ones,
+                # so each hard reset drew more random numbers than the last: the same seed gave a different scene
+                # depending on how many episodes the env had run. The load rebuilds the list; start it empty.
+                inner.object_property_initializers.clear()
             try:
-                self._env.env.reset()
+                inner.reset()
                 return
             except RandomizationError:
-                continue
-        self._env.env.reset()
+                if attempt == attempts - 1:
+                    raise
 
     def _load_init_states(self) -> np.ndarray:
         assert self._init_states is not None
@@ -377,7 +437,10 @@ class LiberoTaskEnv(gym.Env):
             placeholder = np.zeros((self.image_size, self.image_size, 3), dtype=np.uint8)
 
             def gated(obs_cache: dict, _real: Callable = real, _blank: np.ndarray = placeholder) -> np.ndarray:
-                return _real(obs_cache) if self._render_next else _blank
+                if not self._render_next:
+                    return _blank
+                self._make_gl_current()
+                return _real(obs_cache)
 
             gated.__modality__ = real.__modality__  # type: ignore[attr-defined]
             gated._tlcbench_gate = True  # type: ignore[attr-defined]

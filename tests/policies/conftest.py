@@ -1,16 +1,10 @@
-"""Session fixtures of the policy tests: tiny random encoders (built once, offline) and LIBERO-shaped stats."""
+"""Session fixtures of the policy tests: LIBERO-shaped normalisation statistics."""
 
 from __future__ import annotations
 
 from typing import Any
 
 import pytest
-from tiny_models import TinyEncoders, build_tiny_encoders
-
-
-@pytest.fixture(scope="session")
-def tiny_encoders(tmp_path_factory: pytest.TempPathFactory) -> TinyEncoders:
-    return build_tiny_encoders(tmp_path_factory.mktemp("encoders"))
 
 
 @pytest.fixture(scope="session")

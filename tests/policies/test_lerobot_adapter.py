@@ -9,13 +9,14 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from tiny_models import IMAGE_SIZE, TinyEncoders, fake_observation, tiny_settings
+from tiny_models import fake_observation
 
 from tlcbench.bench.executors import build_policy
 from tlcbench.bench.registry import POLICIES
 from tlcbench.policies.base import TaskInfo
 from tlcbench.policies.lerobot_adapter import CheckpointError, LeRobotPolicy
 from tlcbench.policies.libero_contract import frame_needed, libero_to_lerobot
+from tlcbench.policies.tiny import IMAGE_SIZE, TinyEncoders, tiny_settings
 
 WEIGHT_POLICIES = [
     "smolvla",
@@ -61,10 +62,7 @@ def rollout(policy: LeRobotPolicy, steps: int, seed: int = 0) -> np.ndarray:
 
 
 def save(policy: LeRobotPolicy, folder: Path) -> Path:
-    policy.policy.save_pretrained(folder)
-    policy.preprocessor.save_pretrained(folder)
-    policy.postprocessor.save_pretrained(folder)
-    return folder
+    return policy.save_pretrained(folder)
 
 
 @pytest.mark.parametrize("name", WEIGHT_POLICIES)

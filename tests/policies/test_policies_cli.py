@@ -5,11 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from tiny_models import IMAGE_SIZE, TinyEncoders, tiny_settings
 from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
-from tlcbench.bench.registry import POLICIES
+from tlcbench.policies.tiny import TinyEncoders, save_untrained
 
 RUN = ["run", "--suite", "libero_object", "--tasks", "0", "--episodes", "1", "--max-steps", "2"]
 
@@ -23,11 +22,7 @@ def fails_with(args: list[str], message: str) -> None:
 
 @pytest.fixture
 def act_checkpoint(tiny_encoders: TinyEncoders, tmp_path: Path) -> Path:
-    policy = POLICIES.get("act").untrained(image_size=IMAGE_SIZE, **tiny_settings("act", tiny_encoders))
-    folder = tmp_path / "act" / "pretrained_model"
-    for part in (policy.policy, policy.preprocessor, policy.postprocessor):
-        part.save_pretrained(folder)
-    return folder
+    return save_untrained("act", tmp_path / "act" / "pretrained_model", tiny_encoders)
 
 
 def test_run_refuses_bad_checkpoints_in_one_line(act_checkpoint: Path, tmp_path: Path) -> None:

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from tiny_models import TinyEncoders
 from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
+from tlcbench.policies.tiny import TinyEncoders
 
 pytestmark = pytest.mark.slow
 

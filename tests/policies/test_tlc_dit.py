@@ -7,12 +7,13 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from tiny_models import IMAGE_SIZE, TinyEncoders, fake_observation, tiny_settings
+from tiny_models import fake_observation
 from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
 from tlcbench.bench.registry import POLICIES
 from tlcbench.policies.base import TaskInfo
+from tlcbench.policies.tiny import IMAGE_SIZE, TinyEncoders, tiny_settings
 from tlcbench.policies.tlc_dit import ABLATIONS, TLCDiTConfig, TLCDiTPolicy
 from tlcbench.policies.tlc_dit.modeling_tlc_dit import coord_maps
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
+from tlcbench.policies.tiny import TinyEncoders, save_untrained
 from tlcbench.reports.feature_maps import (
     PANELS,
     MapCell,
@@ -22,10 +22,6 @@ from tlcbench.reports.feature_maps import (
     overlay,
     upsample,
 )
-
-# The offline tiny encoders of the policy tests (tests/policies is no package: its folder goes on the path).
-sys.path.insert(0, str(Path(__file__).parents[1] / "policies"))
-from tiny_models import IMAGE_SIZE, TinyEncoders, build_tiny_encoders, tiny_settings
 
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 
@@ -112,20 +108,13 @@ def test_map_arrays_reduce_normalise_and_upsample() -> None:
 
 
 @pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def checkpoints(tmp_path_factory: pytest.TempPathFactory, tiny_encoders: TinyEncoders) -> dict[str, Path]:
     """Tiny random TLC-DiT checkpoints (full model and the no-FiLM ablation), built offline."""
-    from tlcbench.bench.registry import POLICIES
-
     root = tmp_path_factory.mktemp("maps")
-    encoders: TinyEncoders = build_tiny_encoders(root / "encoders")
-    folders = {}
-    for name in ("tlc_dit", "tlc_dit_no_film"):
-        policy = POLICIES.get(name).untrained(image_size=IMAGE_SIZE, **tiny_settings(name, encoders))
-        folder = root / name / "pretrained_model"
-        for part in (policy.policy, policy.preprocessor, policy.postprocessor):
-            part.save_pretrained(folder)
-        folders[name] = folder
-    return folders
+    return {
+        name: save_untrained(name, root / name / "pretrained_model", tiny_encoders)
+        for name in ("tlc_dit", "tlc_dit_no_film")
+    }
 
 
 def fails_with(args: list[str], message: str) -> None:

@@ -1,0 +1,234 @@
+"""`tlcbench perf`: what a run costs on this machine, as ratios measured side by side in one run.
+
+tlcbench perf                                        # every comparison, small offline policies, ~10 min here
+tlcbench perf --only lazy,lerobot --max-steps 120    # some of them, longer episodes
+tlcbench perf --real-size --only lazy,lerobot        # also Multitask DiT at its real size (random weights)
+tlcbench perf --policy multi_task_dit --checkpoint outputs/train/x/checkpoints/last/pretrained_model
+
+Without `--checkpoint` the policies are built offline at toy size with random weights (`tlcbench.policies.tiny`):
+Multitask DiT with the paper's chunking (2 observations, 8 actions) and SmolVLA with its own (1 observation, 50
+actions). Their inference is a small part of a step, so the ratios measure the harness, not the network.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import tempfile
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+__all__ = ["register"]
+
+SECTIONS = ("observation", "harness", "lazy", "lerobot", "workers")
+BUDGET_MS = 5.0  # per 224x224 frame, for perturbations that run every step
+# The issue's targets on a 2-core machine.
+TARGETS = {"harness": 1.03, "lerobot": 3.0, "workers": 1.8}
+PAPER_CHUNKING = {"n_obs_steps": 2, "horizon": 16, "n_action_steps": 8}
+SMOLVLA_CHUNKING = {"chunk_size": 50, "n_action_steps": 50}
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+def _parse_sections(only: str) -> list[str]:
+    chosen = [s.strip() for s in only.split(",") if s.strip()] if only != "all" else list(SECTIONS)
+    unknown = [s for s in chosen if s not in SECTIONS]
+    if unknown or not chosen:
+        _fail(f"unknown --only section(s) {', '.join(unknown) or '(none)'}; valid: all or {', '.join(SECTIONS)}")
+    return chosen
+
+
+def _machine() -> str:
+    return f"{os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, Python {platform.python_version()}"
+
+
+def _print_comparison(console: Any, comparison: Any) -> None:
+    from rich.table import Table
+
+    table = Table(title=comparison.name, title_justify="left")
+    for column in ("", f"median {comparison.unit}", "values"):
+        table.add_column(column)
+    for label, median, values in (
+        (comparison.baseline, comparison.baseline_median, comparison.baseline_values),
+        (comparison.candidate, comparison.candidate_median, comparison.candidate_values),
+    ):
+        table.add_row(label, f"{median:.3f}" if median < 100 else f"{median:.0f}", " ".join(f"{v:.3g}" for v in values))
+    console.print(table)
+    console.print(f"  ratio {comparison.candidate} / {comparison.baseline}: x{comparison.ratio:.2f} (median over "
+                  f"{len(comparison.baseline_values)} repeats)  {_notes(comparison.notes)}")  # fmt: skip
+
+
+def _notes(notes: dict[str, Any]) -> str:
+    return "  ".join(f"{k}={v:.1f}" if isinstance(v, float) else f"{k}={v}" for k, v in notes.items())
+
+
+def _observation_table(console: Any, frames: int, size: int) -> None:
+    from rich.table import Table
+
+    from tlcbench.bench.perf import observation_costs
+
+    costs = list(observation_costs(frames, size))
+    table = Table(title=f"observation perturbations: median ms per {size}x{size} frame over {frames} frames")
+    for column in ("perturbation", "level", "ms/frame", f"within {BUDGET_MS:g} ms"):
+        table.add_column(column)
+    for name, level, ms in costs:
+        table.add_row(name, str(level), f"{ms:.2f}", "yes" if ms <= BUDGET_MS else "NO")
+    console.print(table)
+    worst = max(costs, key=lambda c: c[2])
+    console.print(f"slowest: {worst[0]} level {worst[1]} at {worst[2]:.2f} ms")
+
+
+def _build_policies(root: Path, size: int, real_size: bool) -> dict[str, tuple[str, Path]]:
+    """Label -> (registry name, checkpoint folder) of the offline policies the comparisons use."""
+    from tlcbench.policies.tiny import build_real_size_clip, build_tiny_encoders, save_untrained
+
+    encoders = build_tiny_encoders(root / "encoders", image_size=size)
+    policies = {
+        "Multitask DiT, tiny, n_obs 2 / n_action 8": (
+            "multi_task_dit",
+            save_untrained("multi_task_dit", root / "mtdit", encoders, **PAPER_CHUNKING),
+        ),
+        "SmolVLA, tiny, n_obs 1 / n_action 50": (
+            "smolvla",
+            save_untrained("smolvla", root / "smolvla", encoders, **SMOLVLA_CHUNKING),
+        ),
+    }
+    if real_size:
+        from tlcbench.bench.registry import POLICIES
+
+        clip = build_real_size_clip(root / "clip-vit-b16", image_size=size)
+        policy = POLICIES.get("multi_task_dit").untrained(
+            image_size=size, device="cpu", vision_encoder_name=str(clip), text_encoder_name=str(clip), **PAPER_CHUNKING
+        )
+        policies["Multitask DiT, real size (CLIP-B/16 shapes), n_obs 2 / n_action 8"] = (
+            "multi_task_dit",
+            policy.save_pretrained(root / "mtdit-real"),
+        )
+    return policies
+
+
+def perf(
+    suite: Annotated[str, typer.Option(help="Suite (its first part is used).")] = "libero_object",
+    task: Annotated[int, typer.Option(help="Task id within the suite.")] = 0,
+    episodes: Annotated[int, typer.Option(help="Episodes per side of the lerobot_eval comparison.")] = 2,
+    max_steps: Annotated[int, typer.Option(help="Steps per episode (untrained policies never finish early).")] = 64,
+    repeats: Annotated[int, typer.Option(help="Alternating repeats of every comparison (medians over them).")] = 3,
+    policy: Annotated[str, typer.Option(help="'tiny' (offline toy policies) or a registry name with --checkpoint.")] = (
+        "tiny"
+    ),
+    checkpoint: Annotated[str | None, typer.Option(help="Checkpoint of --policy (a pretrained_model folder).")] = None,
+    only: Annotated[str, typer.Option(help=f"Sections: all or some of {', '.join(SECTIONS)}.")] = "all",
+    real_size: Annotated[bool, typer.Option(help="Also time Multitask DiT at its real size (random weights).")] = False,
+    frames: Annotated[int, typer.Option(help="Frames timed per observation perturbation and level.")] = 50,
+    size: Annotated[int, typer.Option(help="Image size in pixels (rendered frames and policy inputs).")] = 224,
+    seed: Annotated[int, typer.Option(help="Seed of the actions and episodes.")] = 0,
+) -> None:
+    """Measure harness overhead, lazy rendering, lerobot_eval, worker scaling, memory and perturbation costs."""
+    from rich.console import Console
+
+    from tlcbench.bench import perf as measure
+    from tlcbench.bench.registry import POLICIES, SUITES, UnknownNameError
+
+    sections = _parse_sections(only)
+    for name, value, low in (("episodes", episodes, 1), ("max-steps", max_steps, 1), ("repeats", repeats, 1),
+                             ("frames", frames, 1), ("size", size, 16)):  # fmt: skip
+        if value < low:
+            _fail(f"--{name} must be at least {low}, got {value}")
+    if size % 16:
+        _fail(f"--size must be a multiple of 16 (the tiny encoders' patch size), got {size}")
+    try:
+        part = SUITES.get(suite).parts[0]
+        if policy != "tiny":
+            POLICIES.get(policy)
+    except UnknownNameError as exc:
+        _fail(str(exc) + ("" if policy == "tiny" else " (or 'tiny')"))
+    n_tasks = len(SUITES.get(suite).tasks(part))
+    if not 0 <= task < n_tasks:
+        _fail(f"task id {task} out of range for {part}: valid 0..{n_tasks - 1}")
+    if (policy == "tiny") != (checkpoint is None):
+        _fail("--checkpoint goes with --policy <name>; without both, the offline 'tiny' policies are used")
+    if checkpoint is not None and not Path(checkpoint).is_dir():
+        _fail(f"--checkpoint {checkpoint} is not a folder")
+    if real_size and checkpoint is not None:
+        _fail("--real-size builds its own policy: leave out --checkpoint")
+
+    console = Console()
+    setup = measure.PerfSetup(part, task, episodes, max_steps, repeats, size, seed)
+    console.print(f"tlcbench perf on {_machine()}: {part} task {task}, {max_steps}-step episodes, {size}x{size}, "
+                  f"{repeats} repeats")  # fmt: skip
+    results: dict[str, list[Any]] = {}
+    if "observation" in sections:
+        _observation_table(console, frames, size)
+    if "harness" in sections:
+        results["harness"] = [measure.harness_vs_bare_loop(setup)]
+        _print_comparison(console, results["harness"][0])
+    if not {"lazy", "lerobot", "workers"} & set(sections):
+        return
+    with tempfile.TemporaryDirectory(prefix="tlcbench-perf-") as tmp:
+        if checkpoint is None:
+            policies = _build_policies(Path(tmp), size, real_size)
+        else:
+            policies = {f"{policy} ({checkpoint})": (policy, Path(checkpoint))}
+        _run_policy_sections(console, setup, sections, policies, results)
+    _summary(console, results)
+
+
+def _run_policy_sections(
+    console: Any, setup: Any, sections: list[str], policies: dict[str, tuple[str, Path]], results: dict
+) -> None:
+    from tlcbench.bench import perf as measure
+    from tlcbench.bench.executors import build_policy
+
+    # The comparisons that rest on the paper's chunking: the first policy (tiny Multitask DiT, or the user's).
+    paper_label, (paper_name, paper_checkpoint) = next(iter(policies.items()))
+    for label, (name, folder) in policies.items():
+        if "lazy" in sections:
+            live = build_policy(name, str(folder))
+            try:
+                comparison = measure.lazy_vs_eager(setup, live, label)
+            finally:
+                live.close()
+            results.setdefault("lazy", []).append(comparison)
+            _print_comparison(console, comparison)
+        if "lerobot" in sections and (label == paper_label or "real size" in label):
+            comparison = measure.tlcbench_vs_lerobot(setup, name, folder)
+            comparison.notes["policy"] = label
+            results.setdefault("lerobot", []).append(comparison)
+            _print_comparison(console, comparison)
+    if "workers" in sections:
+        identity = build_policy(paper_name, str(paper_checkpoint)).identity
+        comparison = measure.workers_scaling(setup, paper_name, paper_checkpoint, identity)
+        comparison.notes["policy"] = paper_label
+        results["workers"] = [comparison]
+        _print_comparison(console, comparison)
+
+
+def _summary(console: Any, results: dict[str, list[Any]]) -> None:
+    lines = []
+    for comparison in results.get("harness", []):
+        overhead = (1 / comparison.ratio - 1) * 100
+        verdict = "met" if 1 / comparison.ratio <= TARGETS["harness"] else "MISSED"
+        lines.append(f"harness overhead over a bare loop: {overhead:+.1f}% (target <= +3%: {verdict})")
+    for comparison in results.get("lazy", []):
+        lines.append(f"{comparison.name}: x{comparison.ratio:.2f}")
+    for comparison in results.get("lerobot", []):
+        verdict = "met" if comparison.ratio >= TARGETS["lerobot"] else "MISSED"
+        target = f" (target >= x3 for the paper's chunking: {verdict})" if "tiny" in comparison.notes["policy"] else ""
+        lines.append(f"tlcbench vs lerobot_eval, {comparison.notes['policy']}: x{comparison.ratio:.2f}{target}")
+    for comparison in results.get("workers", []):
+        verdict = "met" if comparison.ratio >= TARGETS["workers"] else "MISSED"
+        lines.append(f"2 workers vs 1: x{comparison.ratio:.2f} (target >= x1.8: {verdict}); peak worker memory "
+                     f"{comparison.notes['peak_worker_rss_mb']:.0f} MB")  # fmt: skip
+    if lines:
+        console.print("\nsummary (medians over repeats):")
+        for line in lines:
+            console.print(f"  {line}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(perf)

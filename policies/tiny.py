@@ -1,0 +1,211 @@
+"""Offline stand-ins for the pretrained encoders: tiny random CLIP, DINOv2 and SmolVLM folders.
+
+LeRobot policies load their encoders by name at construction (`from_pretrained`), so a local folder with a saved
+random model and a tokenizer is all they need; every registry entry is then built at toy size (`tiny_settings`).
+The tests use them in place of hub weights, and `tlcbench perf` times the harness with them (a policy whose
+inference is a small part of a step, so the ratios measure the harness, not the network)::
+
+    encoders = build_tiny_encoders(Path("/tmp/enc"))
+    folder = save_untrained("multi_task_dit", Path("/tmp/ckpt"), encoders, n_obs_steps=2, n_action_steps=8)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+IMAGE_SIZE = 64  # the tests' image size; TLC-DiT's DINOv2 always gets an 8x8 patch grid
+# The tokenizers' vocabulary: words of LIBERO instructions (others map to <unk>).
+INSTRUCTIONS = (
+    "pick up the alphabet soup and place it in the basket",
+    "put the black bowl on the plate",
+    "open the top drawer of the cabinet and put the bowl inside",
+    "turn on the stove and put the cream cheese between the ketchup and the tomato sauce",
+)
+SMOLVLM_SPECIALS = [
+    "<pad>",
+    "<unk>",
+    "<|im_start|>",
+    "<end_of_utterance>",
+    "<fake_token_around_image>",
+    "<image>",
+    "<global-img>",
+] + [f"<row_{r}_col_{c}>" for r in range(1, 4) for c in range(1, 4)]
+
+
+@dataclass(frozen=True)
+class TinyEncoders:
+    """Local folders standing in for the hub encoders."""
+
+    clip: Path  # the name contains "clip": Multitask DiT insists on it
+    dinov2: Path
+    smolvlm: Path
+    image_size: int = IMAGE_SIZE  # the square images the encoders (and the policies built on them) take
+
+
+def _word_tokenizer(specials: list[str], bos: str, eos: str) -> Any:
+    from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, processors, trainers
+
+    tokenizer = Tokenizer(models.WordLevel(unk_token="<unk>"))
+    tokenizer.normalizer = normalizers.Lowercase()
+    tokenizer.pre_tokenizer = pre_tokenizers.Whitespace()
+    tokenizer.train_from_iterator(INSTRUCTIONS, trainers.WordLevelTrainer(special_tokens=specials))
+    # CLIP pools its text at the end token: without one, every instruction would embed as its first word.
+    tokenizer.post_processor = processors.TemplateProcessing(
+        single=f"{bos} $A {eos}", special_tokens=[(bos, tokenizer.token_to_id(bos)), (eos, tokenizer.token_to_id(eos))]
+    )
+    return tokenizer
+
+
+def _build_clip(folder: Path, image_size: int) -> None:
+    from transformers import CLIPConfig, CLIPModel, PreTrainedTokenizerFast
+
+    specials = ["<pad>", "<unk>", "<|startoftext|>", "<|endoftext|>"]
+    tokenizer = PreTrainedTokenizerFast(
+        tokenizer_object=_word_tokenizer(specials, "<|startoftext|>", "<|endoftext|>"),
+        unk_token="<unk>",
+        pad_token="<pad>",
+        bos_token="<|startoftext|>",
+        eos_token="<|endoftext|>",
+        model_max_length=77,
+    )
+    text = {"vocab_size": 64, "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1}
+    text |= {"num_attention_heads": 2, "max_position_embeddings": 77, "pad_token_id": 0, "bos_token_id": 2}
+    text |= {"eos_token_id": 3}
+    vision = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2}
+    vision |= {"image_size": image_size, "patch_size": 16}
+    CLIPModel(CLIPConfig(text_config=text, vision_config=vision, projection_dim=32)).save_pretrained(folder)
+    tokenizer.save_pretrained(folder)
+
+
+def _build_dinov2(folder: Path, image_size: int) -> None:
+    from transformers import Dinov2Config, Dinov2Model
+
+    config = Dinov2Config(
+        hidden_size=32, num_hidden_layers=1, num_attention_heads=2, image_size=image_size, patch_size=image_size // 8
+    )
+    Dinov2Model(config).save_pretrained(folder)
+
+
+def _build_smolvlm(folder: Path, image_size: int) -> None:
+    from transformers import (
+        PreTrainedTokenizerFast,
+        SmolVLMConfig,
+        SmolVLMImageProcessor,
+        SmolVLMProcessor,
+        SmolVLMVideoProcessor,
+    )
+
+    tokenizer = PreTrainedTokenizerFast(
+        tokenizer_object=_word_tokenizer(SMOLVLM_SPECIALS, "<|im_start|>", "<end_of_utterance>"),
+        unk_token="<unk>",
+        pad_token="<pad>",
+        bos_token="<|im_start|>",
+        eos_token="<end_of_utterance>",
+        # SmolVLA reads the image tokens off the tokenizer.
+        extra_special_tokens={
+            "fake_image_token": "<fake_token_around_image>",
+            "image_token": "<image>",
+            "global_image_token": "<global-img>",
+            "end_of_utterance_token": "<end_of_utterance>",
+        },
+    )
+    text = {"model_type": "llama", "vocab_size": 128, "hidden_size": 64, "intermediate_size": 128}
+    text |= {"num_hidden_layers": 2, "num_attention_heads": 4, "num_key_value_heads": 2, "head_dim": 16}
+    text |= {"pad_token_id": 0}
+    vision = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2}
+    vision |= {"image_size": image_size, "patch_size": 16}
+    image_token = tokenizer.convert_tokens_to_ids("<image>")
+    SmolVLMConfig(text_config=text, vision_config=vision, scale_factor=2, image_token_id=image_token).save_pretrained(
+        folder
+    )
+    size = {"longest_edge": image_size}
+    images = SmolVLMImageProcessor(do_resize=False, do_image_splitting=False, max_image_size=size, size=size)
+    SmolVLMProcessor(images, tokenizer, SmolVLMVideoProcessor(), image_seq_len=4).save_pretrained(folder)
+
+
+def build_tiny_encoders(root: Path, image_size: int = IMAGE_SIZE) -> TinyEncoders:
+    """Save the three tiny encoders under `root`, for square images of `image_size` pixels (a multiple of 16)."""
+    if image_size % 16:
+        raise ValueError(f"image_size must be a multiple of 16 (the patch size), got {image_size}")
+    encoders = TinyEncoders(root / "tiny-clip", root / "tiny-dinov2", root / "tiny-smolvlm", image_size)
+    _build_clip(encoders.clip, image_size)
+    _build_dinov2(encoders.dinov2, image_size)
+    _build_smolvlm(encoders.smolvlm, image_size)
+    return encoders
+
+
+def tiny_settings(name: str, encoders: TinyEncoders) -> dict[str, Any]:
+    """Config overrides that build registry entry `name` at toy size on the CPU."""
+    settings: dict[str, Any] = {"device": "cpu"}
+    if name == "smolvla":
+        return settings | {
+            "vlm_model_name": str(encoders.smolvlm),
+            "resize_imgs_with_padding": (encoders.image_size, encoders.image_size),
+            "num_vlm_layers": 2,
+            "num_steps": 2,
+            "chunk_size": 10,
+            "n_action_steps": 5,
+        }
+    if name == "act":
+        return settings | {
+            "dim_model": 32,
+            "n_heads": 2,
+            "dim_feedforward": 64,
+            "n_encoder_layers": 1,
+            "n_decoder_layers": 1,
+            "n_vae_encoder_layers": 1,
+            "latent_dim": 8,
+            "chunk_size": 10,
+            "n_action_steps": 5,
+        }
+    settings |= {
+        "vision_encoder_name": str(encoders.clip),
+        "text_encoder_name": str(encoders.clip),
+        "hidden_dim": 32,
+        "num_layers": 1,
+        "num_heads": 2,
+        "timestep_embed_dim": 16,
+        "image_crop_shape": None,
+        "num_inference_steps": 2,
+    }
+    if name.startswith("tlc_dit"):
+        settings |= {
+            "local_encoder_name": str(encoders.dinov2),
+            "local_image_size": encoders.image_size,
+            "film_hidden_dim": 16,
+            "adapter_hidden_dim": 8,
+            "adapter_out_dim": 4,
+            "local_condition_dim": 8,
+        }
+    return settings
+
+
+def save_untrained(name: str, folder: Path, encoders: TinyEncoders, **overrides: Any) -> Path:
+    """Registry entry `name` built at toy size with random weights, saved as a LeRobot `pretrained_model` folder."""
+    from tlcbench.bench.registry import POLICIES
+
+    settings = tiny_settings(name, encoders) | overrides
+    return POLICIES.get(name).untrained(image_size=encoders.image_size, **settings).save_pretrained(folder)
+
+
+def build_real_size_clip(folder: Path, image_size: int = 224) -> Path:
+    """A randomly initialised CLIP with ViT-B/16's shapes (Multitask DiT's default encoder), built offline.
+
+    For timing policies at their real size: the weights are random, the shapes and the compute are CLIP-B/16's.
+    """
+    from transformers import CLIPConfig, CLIPModel, PreTrainedTokenizerFast
+
+    folder = folder if "clip" in folder.name else folder.with_name(f"{folder.name}-clip")  # Multitask DiT checks
+    specials = ["<pad>", "<unk>", "<|startoftext|>", "<|endoftext|>"]
+    tokenizer = PreTrainedTokenizerFast(
+        tokenizer_object=_word_tokenizer(specials, "<|startoftext|>", "<|endoftext|>"),
+        unk_token="<unk>", pad_token="<pad>", bos_token="<|startoftext|>", eos_token="<|endoftext|>",
+        model_max_length=77,
+    )  # fmt: skip
+    text = {"pad_token_id": 0, "bos_token_id": 2, "eos_token_id": 3}  # CLIP's text tower otherwise
+    vision = {"image_size": image_size, "patch_size": 16}  # ViT-B/16: 768 wide, 12 layers (CLIPConfig's defaults)
+    CLIPModel(CLIPConfig(text_config=text, vision_config=vision, projection_dim=512)).save_pretrained(folder)
+    tokenizer.save_pretrained(folder)
+    return folder
