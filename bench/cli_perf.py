@@ -133,6 +133,7 @@ def perf(
 
     from tlcbench.bench import perf as measure
     from tlcbench.bench.registry import POLICIES, SUITES, UnknownNameError
+    from tlcbench.policies.lerobot_checkpoint import quiet_loading
 
     sections = _parse_sections(only)
     for name, value, low in (("episodes", episodes, 1), ("max-steps", max_steps, 1), ("repeats", repeats, 1),
@@ -157,7 +158,7 @@ def perf(
     if real_size and checkpoint is not None:
         _fail("--real-size builds its own policy: leave out --checkpoint")
 
-    console = Console()
+    console = Console(width=140)  # one line per note, also when piped to a file
     setup = measure.PerfSetup(part, task, episodes, max_steps, repeats, size, seed)
     console.print(f"tlcbench perf on {_machine()}: {part} task {task}, {max_steps}-step episodes, {size}x{size}, "
                   f"{repeats} repeats")  # fmt: skip
@@ -171,7 +172,8 @@ def perf(
         return
     with tempfile.TemporaryDirectory(prefix="tlcbench-perf-") as tmp:
         if checkpoint is None:
-            policies = _build_policies(Path(tmp), size, real_size)
+            with quiet_loading():
+                policies = _build_policies(Path(tmp), size, real_size)
         else:
             policies = {f"{policy} ({checkpoint})": (policy, Path(checkpoint))}
         _run_policy_sections(console, setup, sections, policies, results)
@@ -222,8 +224,9 @@ def _summary(console: Any, results: dict[str, list[Any]]) -> None:
         lines.append(f"tlcbench vs lerobot_eval, {comparison.notes['policy']}: x{comparison.ratio:.2f}{target}")
     for comparison in results.get("workers", []):
         verdict = "met" if comparison.ratio >= TARGETS["workers"] else "MISSED"
-        lines.append(f"2 workers vs 1: x{comparison.ratio:.2f} (target >= x1.8: {verdict}); peak worker memory "
-                     f"{comparison.notes['peak_worker_rss_mb']:.0f} MB")  # fmt: skip
+        lines.append(f"2 workers vs 1: x{comparison.ratio:.2f} (target >= x1.8: {verdict}); peak memory per worker "
+                     f"{comparison.notes['peak_rss_mb_1_worker']:.0f} MB alone, "
+                     f"{comparison.notes['peak_rss_mb_per_worker_of_2']:.0f} MB with 2")  # fmt: skip
     if lines:
         console.print("\nsummary (medians over repeats):")
         for line in lines:

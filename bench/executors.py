@@ -223,6 +223,8 @@ def _exit_with_parent(parent_pid: int) -> None:
 def _init_process(setup: WorkerSetup, parent_pid: int, threads: int) -> None:
     global _process_setup, _process_threads
     os.environ.setdefault("MUJOCO_GL", "egl")  # before robosuite is imported; an explicit choice is kept
+    # Mesa's CPU renderer starts one thread per core in every process: workers sharing the cores take their share.
+    os.environ.setdefault("LP_NUM_THREADS", str(threads))
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the driver alone handles it
     _process_setup, _process_threads = setup, threads
     threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()

@@ -14,7 +14,6 @@ so a noisy neighbour slows both; it reports the median of each side and the medi
 
 from __future__ import annotations
 
-import resource
 import statistics
 import time
 from collections.abc import Callable, Iterator
@@ -291,34 +290,59 @@ def _steady_rate(arrivals: list[float], workers: int) -> float:
     return done / (arrivals[-1] - arrivals[workers - 1]) * 3600
 
 
-def _pool_rate(setup: PerfSetup, name: str, checkpoint: Path | None, workers: int, identity: PolicyIdentity) -> float:
+def _peak_rss_mb(pid: int) -> float:
+    """The peak resident memory (VmHWM) of a live process, in MB; 0 once it is gone."""
+    try:
+        with open(f"/proc/{pid}/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def _pool_rate(
+    setup: PerfSetup, name: str, checkpoint: Path | None, workers: int, identity: PolicyIdentity
+) -> tuple[float, float]:
+    """(steady-state episodes per hour, peak MB of the largest worker) of a process pool of `workers`."""
+    import multiprocessing
+
     from tlcbench.bench.executors import ProcessPoolExecutor, WorkerSetup
 
     specs = setup.specs(identity, episodes=4 * workers)
-    pool = ProcessPoolExecutor(WorkerSetup(suite=setup.suite, policy=name, checkpoint=str(checkpoint) if checkpoint
-                                           else None), workers=workers)  # fmt: skip
-    arrivals = []
+    folder = str(checkpoint) if checkpoint else None
+    pool = ProcessPoolExecutor(WorkerSetup(suite=setup.suite, policy=name, checkpoint=folder), workers=workers)
+    arrivals, peak = [], 0.0
     try:
         for record in pool.run(specs):
             if record["status"] != "ok":
                 raise RuntimeError(f"worker episode failed: {record['error']}")
             arrivals.append(time.perf_counter())
+            # Sampled while the workers live: their peaks so far (the last sample holds the whole run's).
+            peak = max([peak, *(_peak_rss_mb(p.pid) for p in multiprocessing.active_children() if p.pid)])
     finally:
         pool.close()
-    return _steady_rate(arrivals, workers)
+    return _steady_rate(arrivals, workers), peak
 
 
 def workers_scaling(setup: PerfSetup, name: str, checkpoint: Path | None, identity: PolicyIdentity) -> Comparison:
     """Steady-state episodes per hour with 1 and 2 worker processes, and the peak memory of a worker."""
-    one, two = _alternate(
-        setup.repeats,
-        lambda: _pool_rate(setup, name, checkpoint, 1, identity),
-        lambda: _pool_rate(setup, name, checkpoint, 2, identity),
-    )
-    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # kB on Linux: the largest child
+    peaks: dict[int, float] = {1: 0.0, 2: 0.0}
+
+    def rate(workers: int) -> Callable[[], float]:
+        def measure() -> float:
+            value, peak = _pool_rate(setup, name, checkpoint, workers, identity)
+            peaks[workers] = max(peaks[workers], peak)
+            return value
+
+        return measure
+
+    one, two = _alternate(setup.repeats, rate(1), rate(2))
     return Comparison(
         "1 vs 2 worker processes", "1 worker", "2 workers", tuple(one), tuple(two), unit="episodes/hour",
-        higher_is_better=True, notes={"peak_worker_rss_mb": peak_mb, "episodes_per_worker": 4},
+        higher_is_better=True,
+        notes={"peak_rss_mb_1_worker": peaks[1], "peak_rss_mb_per_worker_of_2": peaks[2], "episodes_per_worker": 4},
     )  # fmt: skip
 
 

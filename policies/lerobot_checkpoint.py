@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import io
 import json
 import re
 from collections.abc import Collection, Iterator
@@ -131,14 +132,16 @@ def register_policy_type(policy_type: str) -> None:
 
 @contextlib.contextmanager
 def quiet_loading() -> Iterator[None]:
-    """Keep transformers' per-encoder load reports and progress bars out of the harness's output."""
+    """Keep transformers' per-encoder load reports and progress bars, and LeRobot's prints while loading ("Loading
+    weights from local directory"), out of the harness's output. Errors still raise."""
     from transformers.utils import logging as hf_logging
 
     verbosity, bars = hf_logging.get_verbosity(), hf_logging.is_progress_bar_enabled()
     hf_logging.set_verbosity_error()
     hf_logging.disable_progress_bar()
     try:
-        yield
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
     finally:
         hf_logging.set_verbosity(verbosity)
         if bars:

@@ -58,18 +58,29 @@ def _word_tokenizer(specials: list[str], bos: str, eos: str) -> Any:
     return tokenizer
 
 
-def _build_clip(folder: Path, image_size: int) -> None:
-    from transformers import CLIPConfig, CLIPModel, PreTrainedTokenizerFast
+def _fast_tokenizer(specials: list[str], bos: str, eos: str, **extra: Any) -> Any:
+    """A transformers tokenizer over the word-level vocabulary, with `specials` first."""
+    from transformers import PreTrainedTokenizerFast
 
-    specials = ["<pad>", "<unk>", "<|startoftext|>", "<|endoftext|>"]
-    tokenizer = PreTrainedTokenizerFast(
-        tokenizer_object=_word_tokenizer(specials, "<|startoftext|>", "<|endoftext|>"),
+    return PreTrainedTokenizerFast(
+        tokenizer_object=_word_tokenizer(specials, bos, eos),
         unk_token="<unk>",
         pad_token="<pad>",
-        bos_token="<|startoftext|>",
-        eos_token="<|endoftext|>",
-        model_max_length=77,
+        bos_token=bos,
+        eos_token=eos,
+        **extra,
     )
+
+
+def _clip_tokenizer() -> Any:
+    specials = ["<pad>", "<unk>", "<|startoftext|>", "<|endoftext|>"]
+    return _fast_tokenizer(specials, "<|startoftext|>", "<|endoftext|>", model_max_length=77)
+
+
+def _build_clip(folder: Path, image_size: int) -> None:
+    from transformers import CLIPConfig, CLIPModel
+
+    tokenizer = _clip_tokenizer()
     text = {"vocab_size": 64, "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1}
     text |= {"num_attention_heads": 2, "max_position_embeddings": 77, "pad_token_id": 0, "bos_token_id": 2}
     text |= {"eos_token_id": 3}
@@ -90,19 +101,16 @@ def _build_dinov2(folder: Path, image_size: int) -> None:
 
 def _build_smolvlm(folder: Path, image_size: int) -> None:
     from transformers import (
-        PreTrainedTokenizerFast,
         SmolVLMConfig,
         SmolVLMImageProcessor,
         SmolVLMProcessor,
         SmolVLMVideoProcessor,
     )
 
-    tokenizer = PreTrainedTokenizerFast(
-        tokenizer_object=_word_tokenizer(SMOLVLM_SPECIALS, "<|im_start|>", "<end_of_utterance>"),
-        unk_token="<unk>",
-        pad_token="<pad>",
-        bos_token="<|im_start|>",
-        eos_token="<end_of_utterance>",
+    tokenizer = _fast_tokenizer(
+        SMOLVLM_SPECIALS,
+        "<|im_start|>",
+        "<end_of_utterance>",
         # SmolVLA reads the image tokens off the tokenizer.
         extra_special_tokens={
             "fake_image_token": "<fake_token_around_image>",
@@ -195,15 +203,10 @@ def build_real_size_clip(folder: Path, image_size: int = 224) -> Path:
 
     For timing policies at their real size: the weights are random, the shapes and the compute are CLIP-B/16's.
     """
-    from transformers import CLIPConfig, CLIPModel, PreTrainedTokenizerFast
+    from transformers import CLIPConfig, CLIPModel
 
     folder = folder if "clip" in folder.name else folder.with_name(f"{folder.name}-clip")  # Multitask DiT checks
-    specials = ["<pad>", "<unk>", "<|startoftext|>", "<|endoftext|>"]
-    tokenizer = PreTrainedTokenizerFast(
-        tokenizer_object=_word_tokenizer(specials, "<|startoftext|>", "<|endoftext|>"),
-        unk_token="<unk>", pad_token="<pad>", bos_token="<|startoftext|>", eos_token="<|endoftext|>",
-        model_max_length=77,
-    )  # fmt: skip
+    tokenizer = _clip_tokenizer()
     text = {"pad_token_id": 0, "bos_token_id": 2, "eos_token_id": 3}  # CLIP's text tower otherwise
     vision = {"image_size": image_size, "patch_size": 16}  # ViT-B/16: 768 wide, 12 layers (CLIPConfig's defaults)
     CLIPModel(CLIPConfig(text_config=text, vision_config=vision, projection_dim=512)).save_pretrained(folder)

@@ -211,7 +211,11 @@ class LiberoTaskEnv(gym.Env):
         init_state = int(options.get("init_state", 0))
         if not 0 <= init_state < N_INIT_STATES:
             raise ValueError(f"init_state must be in 0..{N_INIT_STATES - 1}, got {init_state}")
-        self._ensure_env()
+        if self._env is None:
+            self._ensure_env()
+            # A model just compiled is as a hard reset would leave it: the first episode needs no second compile.
+            self._pristine = ModelSnapshot(self.model)
+            self._textures.forget()
         rebuild = bool(options.get("rebuild", False))
         # An episode that asked for a rebuild may leave edits a restore can't undo: the next one rebuilds too.
         hard = not self.reuse_scene or self._pristine is None or rebuild or self._rebuild_next

@@ -1,4 +1,4 @@
-"""`tlcbench gallery` and `tlcbench perf`: what a person uses to check the perturbations by eye and by cost."""
+"""`tlcbench gallery`: what a person uses to check the perturbations by eye (their cost: test_perf.py)."""
 
 from __future__ import annotations
 
@@ -36,11 +36,3 @@ def test_gallery_bad_input_writes_nothing(tmp_path: Path) -> None:
     bad_task = _run("gallery", "--suite", "libero_goal", "--task", "10", "--out", str(out), cwd=tmp_path)
     assert bad_task.returncode == 2 and "valid 0..9" in bad_task.stderr.splitlines()[-1]
     assert not out.exists()
-
-
-def test_perf_times_every_observation_perturbation(tmp_path: Path) -> None:
-    done = _run("perf", "--frames", "2", "--size", "64", cwd=tmp_path)
-    assert done.returncode == 0, done.stderr
-    for name in ("motion_blur", "gaussian_blur", "zoom_blur", "fog", "glass_blur", "gaussian_noise", "jpeg"):
-        assert name in done.stdout
-    assert "slowest:" in done.stdout

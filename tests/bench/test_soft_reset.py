@@ -57,7 +57,7 @@ def test_reused_scene_gives_the_episodes_of_a_hard_reset(envs: tuple[LiberoTaskE
     reused, rebuilt = envs
     for i, (seed, init_state, names) in enumerate(EPISODES):
         soft, hard = _episode(reused, seed, init_state, names), _episode(rebuilt, seed, init_state, names)
-        assert (soft["reset"], hard["reset"]) == ("hard" if i == 0 else "soft", "hard")
+        assert (soft["reset"], hard["reset"]) == ("soft", "hard")  # a freshly built scene needs no recompile
         # The initial state, every model parameter and texel, the first frames and the trajectory.
         np.testing.assert_array_equal(soft["start"]["qpos"], hard["start"]["qpos"])
         np.testing.assert_array_equal(soft["start"]["qvel"], hard["start"]["qvel"])

@@ -33,7 +33,8 @@ def test_rendered_observation_follows_lerobot_contract(camera_env: LiberoTaskEnv
     assert state["eef"]["mat"].shape == (3, 3)
     assert state["gripper"]["qpos"].shape == (2,) and state["joints"]["pos"].shape == (7,)
     assert camera_env.observation_space["pixels"]["image"].shape == (128, 128, 3)
-    assert info == {"is_success": False, "instruction": camera_env.task.instruction, "reset": "hard"}  # the first
+    # A freshly built scene is not compiled a second time: the first reset is already a soft one.
+    assert info == {"is_success": False, "instruction": camera_env.task.instruction, "reset": "soft"}
 
 
 def test_unrendered_step_leaves_no_image_and_requested_one_matches_eager(camera_env: LiberoTaskEnv) -> None:

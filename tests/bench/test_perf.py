@@ -1,0 +1,73 @@
+"""`tlcbench perf`: the comparisons it prints, their arithmetic, bad input (timings themselves are never asserted)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from tlcbench.bench.cli import app
+from tlcbench.bench.perf import Comparison, _steady_rate
+
+TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
+
+
+def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([TLCBENCH, "perf", *args], cwd=cwd, capture_output=True, text=True, timeout=900)
+
+
+def test_perf_times_every_observation_perturbation(tmp_path: Path) -> None:
+    done = _run("--only", "observation", "--frames", "2", "--size", "64", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    for name in ("motion_blur", "gaussian_blur", "zoom_blur", "fog", "glass_blur", "gaussian_noise", "jpeg"):
+        assert name in done.stdout
+    assert "slowest:" in done.stdout
+
+
+def test_perf_compares_the_harness_and_lazy_rendering_on_real_episodes(tmp_path: Path) -> None:
+    done = _run("--only", "harness,lazy", "--max-steps", "8", "--repeats", "1", "--size", "64", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    out = done.stdout
+    assert "harness vs bare loop" in out and "bare ControlEnv loop" in out
+    # Both chunkings: the paper's and SmolVLA's, each lazy against eager.
+    assert "lazy vs eager rendering (Multitask DiT, tiny, n_obs 2 / n_action 8)" in out
+    assert "lazy vs eager rendering (SmolVLA, tiny, n_obs 1 / n_action 50)" in out
+    assert out.count("ratio ") == 3 and "policy_ms_per_step=" in out
+    assert "harness overhead over a bare loop:" in out.split("summary")[1]
+    assert not list(tmp_path.iterdir())  # the offline policies live in a temporary folder, gone afterwards
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--only", "lazy,speed"], "valid: all or observation, harness, lazy, lerobot, workers"),
+        (["--size", "70"], "multiple of 16"),
+        (["--repeats", "0"], "--repeats must be at least 1"),
+        (["--checkpoint", "somewhere"], "--checkpoint goes with --policy"),
+        (["--policy", "multi_task_dt", "--checkpoint", "x"], "multi_task_dit"),
+        (["--suite", "libero_spacial"], "libero_spatial"),
+        (["--task", "12"], "valid 0..9"),
+    ],
+)
+def test_perf_refuses_bad_input_in_one_line(args: list[str], message: str) -> None:
+    result = CliRunner().invoke(app, ["perf", *args])
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
+
+
+def test_ratios_are_medians_of_per_repeat_ratios_in_the_faster_direction() -> None:
+    times = Comparison("t", "slow", "fast", (4.0, 9.0, 6.0), (2.0, 3.0, 1.0))
+    assert times.ratio == 3.0 and times.baseline_median == 6.0  # ratios 2, 3, 6
+    rates = Comparison("r", "1 worker", "2 workers", (10.0, 10.0, 12.0), (19.0, 18.0, 24.0), higher_is_better=True)
+    assert rates.ratio == 1.9
+
+
+def test_steady_rate_leaves_out_each_workers_first_episode() -> None:
+    # Two workers: the first two arrivals carry process start and build; four episodes in 20 s after them.
+    assert _steady_rate([30.0, 31.0, 36.0, 41.0, 46.0, 51.0], workers=2) == pytest.approx(4 / 20 * 3600)
+    with pytest.raises(ValueError, match="more than 2 episodes"):
+        _steady_rate([1.0, 2.0], workers=2)
