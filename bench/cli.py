@@ -353,6 +353,13 @@ def run(
         float | None,
         typer.Option(help="Seconds an episode may take before it ends as an error.", rich_help_panel="Faults"),
     ] = None,
+    videos: Annotated[
+        bool,
+        typer.Option(
+            help="Film every episode: videos/<key>.mp4 and frames/<key>.png (renders every step: slower).",
+            rich_help_panel="Execution",
+        ),
+    ] = False,
     out: Annotated[
         Path | None,
         typer.Option(help="Run folder (default: runs/<policy>-<suite>-seed<S>).", rich_help_panel="Execution"),
@@ -391,7 +398,9 @@ def run(
     out = out if out is not None else Path("runs") / f"{policy}-{suite}-seed{seed}"
     from tlcbench.bench.cli_execution import ExecutionOptions, execution_problem
 
-    options = ExecutionOptions(workers, executor, address, gpus_per_worker, retries, max_errors, episode_timeout)
+    options = ExecutionOptions(
+        workers, executor, address, gpus_per_worker, retries, max_errors, episode_timeout, videos=videos
+    )
     if (problem := execution_problem(options)) is not None:
         _fail(problem)
     plan = _plan_run(

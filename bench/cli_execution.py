@@ -32,6 +32,7 @@ class ExecutionOptions:
     retries: int = 1
     max_errors: int | None = None
     episode_timeout: float | None = None
+    videos: bool = False  # film every episode (videos/<key>.mp4, frames/<key>.png)
 
 
 def execution_problem(options: ExecutionOptions) -> str | None:
@@ -67,10 +68,10 @@ def make_executor(options: ExecutionOptions, spec: RunSpec, policy: Policy, suit
 
     timeout = options.episode_timeout
     if options.executor == "local" and options.workers == 1:
-        inner: Any = InProcessExecutor(Worker(policy, suite), episode_timeout=timeout)
+        inner: Any = InProcessExecutor(Worker(policy, suite, videos=options.videos), episode_timeout=timeout)
         return RetryingExecutor(inner, retries=options.retries)
     policy.close()  # each worker process or actor builds its own; this one only answered the validation
-    setup = WorkerSetup(suite=spec.suite, policy=spec.policy, checkpoint=spec.checkpoint)
+    setup = WorkerSetup(suite=spec.suite, policy=spec.policy, checkpoint=spec.checkpoint, videos=options.videos)
     if options.executor == "ray":
         from tlcbench.bench.ray_executor import RayExecutor
 

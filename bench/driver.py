@@ -30,6 +30,7 @@ from typing import Any
 from tlcbench.bench.episodes import EpisodeSpec, RunSpec
 from tlcbench.bench.executors import Executor
 from tlcbench.bench.store import ResultStore
+from tlcbench.bench.videos import MEDIA_KEY
 from tlcbench.policies.base import PolicyIdentity
 
 __all__ = [
@@ -170,6 +171,9 @@ def drive(
         try:
             for record in records:
                 record["run_id"] = run_id
+                media = record.pop(MEDIA_KEY, None)
+                if media:  # before the record: a stored episode never lacks the video it was filmed with
+                    store.save_media(record["key"], media)
                 store.append(record)
                 on_record(record)
                 outcome.records += 1

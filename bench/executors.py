@@ -76,9 +76,10 @@ class _PolicyGuard:
 class Worker:
     """Runs episode specs with one policy, rebuilding the env only when the task changes."""
 
-    def __init__(self, policy: Policy, suite: Any) -> None:
+    def __init__(self, policy: Policy, suite: Any, videos: bool = False) -> None:
         self.policy = policy
-        self.suite = suite  # a suite of the SUITES registry: make_env(part, task_id, ...), tasks(part)
+        self.suite = suite  # a suite of the SUITES registry: make_env(part, task_id, ...), tasks(part), cameras
+        self.videos = videos  # film every episode: every camera of the suite, rendered every step
         self._env: Any = None
         self._env_for_key: tuple | None = None
 
@@ -97,7 +98,7 @@ class Worker:
             self._drop_env()
             return error_record(spec, exc)
         guard = _PolicyGuard(self.policy)
-        record = run_episode(env, guard, spec, task, should_stop)  # type: ignore[arg-type]
+        record = run_episode(env, guard, spec, task, should_stop, film=self.videos)  # type: ignore[arg-type]
         if record["status"] == "error":
             if guard.raised or record["error"] == "non-finite action":
                 record["error"] = POLICY_ERROR_PREFIX + record["error"]  # see bench.faults: never retried
@@ -108,10 +109,13 @@ class Worker:
         key = (spec.suite, spec.task_id, spec.max_steps, spec.image_size)
         if self._env is None or key != self._env_for_key:
             self._drop_env()
+            cameras = tuple(self.policy.cameras)
+            if self.videos:  # the film shows every camera, whichever the policy reads
+                cameras = tuple(getattr(self.suite, "cameras", cameras))
             self._env = self.suite.make_env(
                 spec.suite,
                 spec.task_id,
-                cameras=tuple(self.policy.cameras),
+                cameras=cameras,
                 image_size=spec.image_size,
                 privileged=bool(self.policy.needs_privileged_state),
                 max_steps=spec.max_steps,
@@ -138,9 +142,11 @@ class WorkerSetup:
     policy: str  # a POLICIES name
     checkpoint: str | None = None
     policy_options: tuple[tuple[str, Any], ...] = ()
+    videos: bool = False
 
     def build(self) -> Worker:
-        return Worker(build_policy(self.policy, self.checkpoint, **dict(self.policy_options)), SUITES.get(self.suite))
+        policy = build_policy(self.policy, self.checkpoint, **dict(self.policy_options))
+        return Worker(policy, SUITES.get(self.suite), videos=self.videos)
 
 
 class Executor(Protocol):

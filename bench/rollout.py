@@ -12,10 +12,12 @@ and never as a policy failure::
 
 Cameras render only the frames the policy will read (`policy.needs_frame`); `eager=True` renders every step, which
 gives the same inputs, actions and outcome (tests/bench/test_lazy_rendering.py) at several times the cost.
+`film=True` renders every step too and hands the episode's video back under `videos.MEDIA_KEY` (bench/videos.py).
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -23,6 +25,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from tlcbench.bench.episodes import EpisodeSpec
+from tlcbench.bench.videos import MEDIA_KEY, EpisodeFilm
 from tlcbench.policies.base import Policy, TaskInfo
 
 __all__ = ["EpisodeEnv", "EpisodeInterrupted", "error_record", "run_episode"]
@@ -111,6 +114,17 @@ def _perturbed(env: Any, spec: EpisodeSpec, seed: np.random.SeedSequence, record
     return wrap(env, names, params)
 
 
+def _attach_film(record: dict[str, Any], frames: EpisodeFilm) -> None:
+    """The episode's video, if it can be encoded: a failed encoding loses the video, never the outcome."""
+    try:
+        media = frames.encode()
+    except Exception as exc:
+        print(f"warning: episode {record['key']}: no video ({_describe(exc)})", file=sys.stderr)
+        return
+    if media:
+        record[MEDIA_KEY] = media
+
+
 def run_episode(
     env: EpisodeEnv,
     policy: Policy,
@@ -119,6 +133,7 @@ def run_episode(
     should_stop: Callable[[], bool] | None = None,
     *,
     eager: bool = False,
+    film: bool = False,
 ) -> dict[str, Any]:
     """Run `spec` on `env` (built for its task) with `policy`; returns the episode record.
 
@@ -128,6 +143,8 @@ def run_episode(
     """
     stop = should_stop or _never
     record = _base_record(spec)
+    frames = EpisodeFilm() if film else None
+    eager = eager or film
     instruction = record["policy_instruction"]
     clock = time.perf_counter
     sim_s = policy_s = 0.0
@@ -149,6 +166,8 @@ def run_episode(
         t2 = clock()
         policy_s += t1 - t0
         sim_s += t2 - t1
+        if frames is not None:
+            frames.add(obs)
         if info.get("perturbation_measured"):
             record["perturbation"]["measured"] = info["perturbation_measured"]
         instruction = record["policy_instruction"] = info.get("instruction", instruction)
@@ -166,6 +185,8 @@ def run_episode(
             policy_s += t1 - t0
             sim_s += t2 - t1
             steps = t + 1
+            if frames is not None:
+                frames.add(obs)
             if terminated:  # LIBERO terminates on success only; another suite may say otherwise in info
                 success = bool(info.get("is_success", True))
                 break
@@ -175,6 +196,8 @@ def run_episode(
         record.update(status="error", error=str(exc))
     except Exception as exc:  # any harness failure is recorded, never counted as a policy failure
         record.update(status="error", error=_describe(exc))
+    if frames is not None:
+        _attach_film(record, frames)
     record.update(
         success=success and record["status"] == "ok",
         steps=steps,

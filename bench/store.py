@@ -220,6 +220,18 @@ class ResultStore:
         if record.get("status") in FINISHED_STATUSES:
             self._finished.add(key)
 
+    def save_media(self, key: str, media: dict[str, bytes]) -> None:
+        """Store an episode's video and first frame (`bench.videos`) where the reports look for them."""
+        from tlcbench.reports.records import frame_path, video_path
+
+        for path, data in (
+            (video_path(self.out, key), media.get("video")),
+            (frame_path(self.out, key), media.get("first_frame")),
+        ):
+            if data:
+                path.parent.mkdir(exist_ok=True)
+                _write_atomically(path, data)
+
     @property
     def finished_keys(self) -> frozenset[str]:
         """Keys of the stored episodes with status "ok" or "error"."""

@@ -102,6 +102,7 @@ class LiberoSuite:
     name: str
     parts: tuple[str, ...]
     description: str
+    cameras: ClassVar[tuple[str, ...]] = tuple(CAMERA_KEYS)  # every camera an env of the suite can render
 
     def tasks(self, part: str) -> tuple[TaskInfo, ...]:
         return suite_tasks(part)
