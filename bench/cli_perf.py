@@ -2,7 +2,7 @@
 
 tlcbench perf                                        # every comparison, small offline policies, ~10 min here
 tlcbench perf --only lazy,lerobot --max-steps 120    # some of them, longer episodes
-tlcbench perf --real-size --only lazy,lerobot        # also Multitask DiT at its real size (random weights)
+tlcbench perf --real-size --only lazy,lerobot        # Multitask DiT at its real size instead (random weights)
 tlcbench perf --policy multi_task_dit --checkpoint outputs/train/x/checkpoints/last/pretrained_model
 
 Without `--checkpoint` the policies are built offline at toy size with random weights (`tlcbench.policies.tiny`):
@@ -87,8 +87,17 @@ def _build_policies(root: Path, size: int, real_size: bool) -> dict[str, tuple[s
     """Label -> (registry name, checkpoint folder) of the offline policies the comparisons use."""
     from tlcbench.policies.tiny import build_real_size_clip, build_tiny_encoders, save_untrained
 
+    if real_size:
+        from tlcbench.bench.registry import POLICIES
+
+        clip = build_real_size_clip(root / "clip-vit-b16", image_size=size)
+        policy = POLICIES.get("multi_task_dit").untrained(
+            image_size=size, device="cpu", vision_encoder_name=str(clip), text_encoder_name=str(clip), **PAPER_CHUNKING
+        )
+        label = "Multitask DiT, real size (CLIP-B/16 shapes), n_obs 2 / n_action 8"
+        return {label: ("multi_task_dit", policy.save_pretrained(root / "mtdit-real"))}
     encoders = build_tiny_encoders(root / "encoders", image_size=size)
-    policies = {
+    return {
         "Multitask DiT, tiny, n_obs 2 / n_action 8": (
             "multi_task_dit",
             save_untrained("multi_task_dit", root / "mtdit", encoders, **PAPER_CHUNKING),
@@ -98,18 +107,6 @@ def _build_policies(root: Path, size: int, real_size: bool) -> dict[str, tuple[s
             save_untrained("smolvla", root / "smolvla", encoders, **SMOLVLA_CHUNKING),
         ),
     }
-    if real_size:
-        from tlcbench.bench.registry import POLICIES
-
-        clip = build_real_size_clip(root / "clip-vit-b16", image_size=size)
-        policy = POLICIES.get("multi_task_dit").untrained(
-            image_size=size, device="cpu", vision_encoder_name=str(clip), text_encoder_name=str(clip), **PAPER_CHUNKING
-        )
-        policies["Multitask DiT, real size (CLIP-B/16 shapes), n_obs 2 / n_action 8"] = (
-            "multi_task_dit",
-            policy.save_pretrained(root / "mtdit-real"),
-        )
-    return policies
 
 
 def perf(
@@ -123,7 +120,9 @@ def perf(
     ),
     checkpoint: Annotated[str | None, typer.Option(help="Checkpoint of --policy (a pretrained_model folder).")] = None,
     only: Annotated[str, typer.Option(help=f"Sections: all or some of {', '.join(SECTIONS)}.")] = "all",
-    real_size: Annotated[bool, typer.Option(help="Also time Multitask DiT at its real size (random weights).")] = False,
+    real_size: Annotated[
+        bool, typer.Option(help="Time Multitask DiT at its real size (random weights) instead of the tiny policies.")
+    ] = False,
     frames: Annotated[int, typer.Option(help="Frames timed per observation perturbation and level.")] = 50,
     size: Annotated[int, typer.Option(help="Image size in pixels (rendered frames and policy inputs).")] = 224,
     seed: Annotated[int, typer.Option(help="Seed of the actions and episodes.")] = 0,
@@ -197,7 +196,7 @@ def _run_policy_sections(
                 live.close()
             results.setdefault("lazy", []).append(comparison)
             _print_comparison(console, comparison)
-        if "lerobot" in sections and (label == paper_label or "real size" in label):
+        if "lerobot" in sections and label == paper_label:
             comparison = measure.tlcbench_vs_lerobot(setup, name, folder)
             comparison.notes["policy"] = label
             results.setdefault("lerobot", []).append(comparison)
