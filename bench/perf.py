@@ -4,7 +4,8 @@ Every comparison runs its two sides alternately, `repeats` times, on the same ta
 so a noisy neighbour slows both; it reports the median of each side and the median of the per-repeat ratios:
 
 - harness vs bare loop: the same actions stepped through `run_episode` on `LiberoTaskEnv` and through a plain loop
-  over LIBERO's own `ControlEnv`, both rendering both cameras every step (stepping only: resets are timed apart);
+  over LIBERO's own `ControlEnv`, both rendering both cameras every step (stepping only: resets are timed apart;
+  2 x repeats + 1 pairs, since the difference is smaller than the machine's noise);
 - lazy vs eager rendering: whole episodes of one policy rendering only the frames it reads, then every frame;
 - tlcbench vs lerobot_eval: the same checkpoint, task, init states and episode length through tlcbench's rollout
   (one worker, its env built and reset once beforehand, as lerobot_eval's env is) and LeRobot's own eval loop;
@@ -184,7 +185,8 @@ def harness_vs_bare_loop(setup: PerfSetup) -> Comparison:
 
     try:
         harness()  # builds the env and does its hard reset
-        bare_s, harness_s = _alternate(setup.repeats, bare_loop, harness)
+        # The two sides differ by a few percent at most while a 2-core machine's noise is of that size: more pairs.
+        bare_s, harness_s = _alternate(2 * setup.repeats + 1, bare_loop, harness)
     finally:
         env.close()
         bare.close()
