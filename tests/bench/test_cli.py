@@ -3,19 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from cli_helpers import ENV, TLCBENCH, run_tlcbench
 
 pytestmark = pytest.mark.slow
 
-TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
-ENV = {**os.environ, "MUJOCO_GL": "egl"}
 ZERO_RUN = [
     "run",
     "--policy",
@@ -55,7 +52,7 @@ DESIGN_FIELDS = {
 
 
 def tlcbench(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([TLCBENCH, *args], cwd=cwd, env=ENV, capture_output=True, text=True, timeout=300)
+    return run_tlcbench(*args, cwd=cwd, timeout=300)
 
 
 def error_line(done: subprocess.CompletedProcess[str]) -> str:

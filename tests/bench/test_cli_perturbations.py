@@ -2,22 +2,15 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import matplotlib.image
-
-TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
-
-
-def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([TLCBENCH, *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+from cli_helpers import run_tlcbench
 
 
 def test_gallery_has_a_row_per_perturbation_and_a_column_per_level(tmp_path: Path) -> None:
     out = tmp_path / "gallery.png"
-    done = _run(
+    done = run_tlcbench(
         "gallery", "--suite", "libero_goal", "--task", "1", "--perturb", "camera,gaussian_blur", "--levels", "1,5",
         "--size", "64", "--out", str(out), cwd=tmp_path,
     )  # fmt: skip
@@ -29,10 +22,10 @@ def test_gallery_has_a_row_per_perturbation_and_a_column_per_level(tmp_path: Pat
 
 def test_gallery_bad_input_writes_nothing(tmp_path: Path) -> None:
     out = tmp_path / "g.png"
-    bad_level = _run(
+    bad_level = run_tlcbench(
         "gallery", "--suite", "libero_goal", "--task", "1", "--levels", "6", "--out", str(out), cwd=tmp_path
     )
     assert bad_level.returncode == 2 and "1..5" in bad_level.stderr.splitlines()[-1]
-    bad_task = _run("gallery", "--suite", "libero_goal", "--task", "10", "--out", str(out), cwd=tmp_path)
+    bad_task = run_tlcbench("gallery", "--suite", "libero_goal", "--task", "10", "--out", str(out), cwd=tmp_path)
     assert bad_task.returncode == 2 and "valid 0..9" in bad_task.stderr.splitlines()[-1]
     assert not out.exists()

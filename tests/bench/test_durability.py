@@ -4,19 +4,16 @@ the records of an uninterrupted one-worker run, whatever the worker count."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from cli_helpers import ENV, TLCBENCH
 
 pytestmark = pytest.mark.slow
 
-TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
-ENV = {**os.environ, "MUJOCO_GL": "egl"}
 RUN = ["run", "--policy", "random", "--suite", "libero_object", "--tasks", "0", "--episodes", "5", "--max-steps", "20"]
 TIMING_FIELDS = {"run_id", "wall_s", "sim_s", "policy_s"}
 

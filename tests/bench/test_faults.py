@@ -9,10 +9,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_helpers import run_tlcbench
 
 pytestmark = pytest.mark.slow
 
-TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
 PLUGINS = Path(__file__).parents[1] / "plugins"
 RUN = ["run", "--suite", "libero_object", "--tasks", "0", "--max-steps", "5"]
 
@@ -34,7 +34,7 @@ def fault_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
 
 
 def tlcbench(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([TLCBENCH, *args], env=env, capture_output=True, text=True, timeout=300)
+    return run_tlcbench(*args, env=env, timeout=300)
 
 
 def records(out: Path) -> list[dict]:

@@ -3,20 +3,18 @@
 from __future__ import annotations
 
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from cli_helpers import run_tlcbench
 from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
 from tlcbench.bench.perf import Comparison, _steady_rate
 
-TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
-
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([TLCBENCH, "perf", *args], cwd=cwd, capture_output=True, text=True, timeout=900)
+    return run_tlcbench("perf", *args, cwd=cwd, timeout=900)
 
 
 def test_perf_times_every_observation_perturbation(tmp_path: Path) -> None:

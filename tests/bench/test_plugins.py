@@ -9,9 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_helpers import TLCBENCH
 
 PLUGINS = Path(__file__).parents[1] / "plugins"
-TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
 
 
 def _install(package: str, target: Path) -> dict[str, str]:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from cli_helpers import TLCBENCH
 
 from tlcbench.bench.episodes import EpisodeSpec, RunSpec
 from tlcbench.bench.executors import InProcessExecutor, Worker, WorkerSetup
@@ -27,7 +28,6 @@ pytestmark = pytest.mark.slow
 
 SUITE = "libero_object"
 TIMING_FIELDS = ("run_id", "wall_s", "sim_s", "policy_s")
-TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
 PLUGINS = Path(__file__).parents[1] / "plugins"
 # Before Ray starts: every listener on loopback, no usage report (shared/ENVIRONMENT.md, "Ray").
 RAY_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
