@@ -202,7 +202,9 @@ def _run_policy_sections(
             results.setdefault("lerobot", []).append(comparison)
             _print_comparison(console, comparison)
     if "workers" in sections:
-        identity = build_policy(paper_name, str(paper_checkpoint)).identity
+        live = build_policy(paper_name, str(paper_checkpoint))  # the identity names its checkpoint's digest
+        identity = live.identity
+        live.close()
         comparison = measure.workers_scaling(setup, paper_name, paper_checkpoint, identity)
         comparison.notes["policy"] = paper_label
         results["workers"] = [comparison]

@@ -51,11 +51,10 @@ def _perturbed_reset(
 
 def _gallery_cell(env: Any, names: tuple[str, ...], level: int, seed: Any, init_state: int) -> tuple[Any, str]:
     """Both cameras side by side (upright, as LeRobot shows them) and the instruction the policy is given."""
-    import numpy as np
+    from tlcbench.bench.videos import upright_side_by_side
 
     obs, info = _perturbed_reset(env, names, level, seed, init_state)
-    views = [image[::-1, ::-1] for image in obs["pixels"].values()]  # LIBERO renders upside down
-    return np.concatenate(views, axis=1), info["instruction"]
+    return upright_side_by_side(obs["pixels"]), info["instruction"]
 
 
 def gallery(

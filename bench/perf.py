@@ -206,11 +206,10 @@ def lazy_vs_eager(setup: PerfSetup, policy: Any, label: str) -> Comparison:
     specs = setup.specs(policy.identity, episodes=max(setup.repeats, 1))
     task = setup.task()
     records: dict[bool, list[dict]] = {True: [], False: []}
-    counter = iter(range(10**9))
 
     def episode(eager: bool) -> Callable[[], float]:
         def run() -> float:
-            spec = specs[next(counter) // 2 % len(specs)]  # both sides of a repeat run the same init state
+            spec = specs[len(records[eager]) % len(specs)]  # both sides of a repeat run the same init state
             record = run_episode(env, policy, spec, task, eager=eager)
             if record["status"] != "ok":
                 raise RuntimeError(f"{label} episode failed: {record['error']}")

@@ -3,7 +3,7 @@
 Filming renders both cameras on every step (otherwise only the frames the policy reads are rendered), so it costs
 what eager rendering costs; without `--videos` nothing is rendered for it. The frames are those after the
 observation perturbations, shown upright with the agentview left of the wrist camera. A worker encodes them
-(H.264 in memory, ~0.5 MB per 280-step episode at 224 px) and hands the bytes back with the record under
+(H.264, in memory) and hands the bytes back with the record under
 `MEDIA_KEY`; the driver, the only writer of the run folder, stores them as `videos/<key>.mp4` and
 `frames/<key>.png`, which the HTML report links::
 
@@ -19,10 +19,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FPS", "MEDIA_KEY", "EpisodeFilm", "decode_video"]
+__all__ = ["FPS", "MEDIA_KEY", "EpisodeFilm", "decode_video", "upright_side_by_side"]
 
 MEDIA_KEY = "_media"  # never stored in episodes.jsonl: the driver takes it out of the record
 FPS = 20  # LIBERO's control frequency
+
+
+def upright_side_by_side(pixels: dict[str, np.ndarray]) -> np.ndarray:
+    """The cameras of one observation in one image, left to right, turned upright as LeRobot shows them."""
+    return np.concatenate([image[::-1, ::-1] for image in pixels.values()], axis=1)
 
 
 class EpisodeFilm:
@@ -34,7 +39,7 @@ class EpisodeFilm:
     def add(self, observation: dict[str, Any]) -> None:
         pixels = observation.get("pixels") or {}
         if pixels:
-            self.frames.append(np.concatenate([image[::-1, ::-1] for image in pixels.values()], axis=1))
+            self.frames.append(upright_side_by_side(pixels))
 
     def encode(self) -> dict[str, bytes]:
         if not self.frames:

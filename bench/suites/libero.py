@@ -5,28 +5,23 @@ success from the task's own BDDL goal check. Cameras render only when the rollou
 (`request_frame`), through a gate on robosuite's camera sensors, so the frames a policy sees are bit-identical to eager
 rendering while the frames nobody looks at cost nothing.
 
-Episodes of one task reuse the compiled scene (a soft reset, ~0.05 s instead of a 2-3 s recompile that also leaks
-~30 MB of GL memory): the model parameters saved after the last hard reset are written back and edited textures
-restored first, so an episode starts exactly as it would after a hard reset (tests/bench/test_soft_reset.py).
+Episodes of one task reuse the compiled scene (a soft reset, ~0.2 s with its first frame, instead of a 2-3 s
+recompile that also keeps ~16 MB more memory each time): the model parameters saved after the last compile are
+written back and edited textures restored first, so an episode starts exactly as it would after a hard reset
+(tests/bench/test_soft_reset.py). LIBERO's own tasks, init states and envs come from `libero_tasks`.
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
-import logging
-import os
-import sys
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cache
 from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 
 from tlcbench.bench.suites.libero_state import privileged_state
+from tlcbench.bench.suites.libero_tasks import control_env, init_states, suite_tasks
 from tlcbench.bench.suites.model_snapshot import ModelSnapshot, TextureJournal
 from tlcbench.perturbations.scene import PlacementRegion, collision_geoms_by_root
 from tlcbench.policies.base import TaskInfo
@@ -37,6 +32,9 @@ __all__ = [
     "LiberoSuite",
     "LiberoTaskEnv",
     "SimulationUnstableError",
+    "control_env",
+    "init_states",
+    "suite_tasks",
 ]
 
 # LeRobot's step limits (lerobot.envs.libero.TASK_SUITE_MAX_STEPS).
@@ -46,53 +44,6 @@ CAMERA_KEYS = {"agentview": "image", "robot0_eye_in_hand": "image2"}
 NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
 SETTLE_STEPS = 10
 N_INIT_STATES = 50
-
-
-def _quiet_imports() -> None:
-    """Keep robosuite's import-time chatter (macro-file warnings, an escape-sequence warning) off the console."""
-    os.environ.setdefault("MUJOCO_GL", "egl")  # robosuite reads it at import time
-    if "robosuite" in sys.modules:
-        return
-    warnings.filterwarnings("ignore", message="invalid escape sequence", category=SyntaxWarning)
-    logging.getLogger("robosuite_logs").addFilter(lambda record: "macro" not in record.getMessage())
-
-
-def _libero_benchmark(name: str) -> Any:
-    _quiet_imports()
-    from libero.libero import benchmark
-
-    with contextlib.redirect_stdout(io.StringIO()):  # it prints its task order on every construction
-        return benchmark.get_benchmark_dict()[name]()
-
-
-@cache
-def suite_tasks(benchmark_name: str) -> tuple[TaskInfo, ...]:
-    """Task descriptions parsed from the BDDL files (no simulator built)."""
-    _quiet_imports()
-    from libero.libero import get_libero_path
-    from libero.libero.envs.bddl_utils import robosuite_parse_problem
-
-    bench = _libero_benchmark(benchmark_name)
-    tasks = []
-    for i in range(bench.n_tasks):
-        task = bench.get_task(i)
-        problem = robosuite_parse_problem(bddl_path(task, get_libero_path("bddl_files")))
-        tasks.append(
-            TaskInfo(
-                suite=benchmark_name,
-                task_id=i,
-                name=task.name,
-                instruction=task.language,
-                goal=tuple(tuple(str(a).lower() for a in pred) for pred in problem["goal_state"]),
-                objects=tuple(sorted(n for names in problem["objects"].values() for n in names)),
-                fixtures=tuple(sorted(n for names in problem["fixtures"].values() for n in names)),
-            )
-        )
-    return tuple(tasks)
-
-
-def bddl_path(task: Any, root: str) -> str:
-    return os.path.join(root, task.problem_folder, task.bddl_file)
 
 
 @dataclass(frozen=True)
@@ -124,28 +75,6 @@ LiberoPaper = LiberoSuite(
     ("libero_object", "libero_spatial", "libero_goal", "libero_10"),
     "the paper's four suites: object, spatial, goal, libero_10",
 )
-
-
-def control_env(suite: str, task_id: int, cameras: tuple[str, ...], image_size: int) -> Any:
-    """LIBERO's own env of a task (`ControlEnv`), rendering `cameras` on every step (none: no renderer at all)."""
-    _quiet_imports()
-    from libero.libero import get_libero_path
-    from libero.libero.envs.env_wrapper import ControlEnv
-
-    task = _libero_benchmark(suite).get_task(task_id)
-    return ControlEnv(
-        bddl_file_name=bddl_path(task, get_libero_path("bddl_files")),
-        use_camera_obs=bool(cameras),
-        has_offscreen_renderer=bool(cameras),
-        camera_names=list(cameras) or ["agentview"],
-        camera_heights=image_size,
-        camera_widths=image_size,
-    )
-
-
-def init_states(suite: str, task_id: int) -> np.ndarray:
-    """The task's 50 fixed init states, as LIBERO ships them."""
-    return _libero_benchmark(suite).get_task_init_states(task_id)
 
 
 class SimulationUnstableError(RuntimeError):
@@ -212,31 +141,27 @@ class LiberoTaskEnv(gym.Env):
         init_state = int(options.get("init_state", 0))
         if not 0 <= init_state < N_INIT_STATES:
             raise ValueError(f"init_state must be in 0..{N_INIT_STATES - 1}, got {init_state}")
-        if self._env is None:
+        # A model just compiled is as a hard reset would leave it: its first episode needs no second compile.
+        fresh = self._env is None
+        if fresh:
             self._ensure_env()
-            # A model just compiled is as a hard reset would leave it: the first episode needs no second compile.
-            self._pristine = ModelSnapshot(self.model)
-            self._textures.forget()
         rebuild = bool(options.get("rebuild", False))
         # An episode that asked for a rebuild may leave edits a restore can't undo: the next one rebuilds too.
-        hard = not self.reuse_scene or self._pristine is None or rebuild or self._rebuild_next
+        hard = not self.reuse_scene or (not fresh and (rebuild or self._rebuild_next))
         self._rebuild_next = rebuild
-        if not hard:
+        if not (hard or fresh):
             self._undo_scene_edits()
         if seed is not None:
             # LIBERO re-places fixtures from the GLOBAL np.random on every reset; init states don't store them.
             np.random.seed(seed % 2**32)
         self._render_next = False
         self._reset_inner(hard)
-        if hard:
-            self._pristine = ModelSnapshot(self.model)
-            self._textures.forget()
+        if hard or fresh:
+            self._adopt_new_model()
         # The gripper integrates its commands into `current_action`, which survives every reset (hard ones too):
         # without this an episode would start from where the previous one left the gripper.
         for robot in self._env.env.robots:
             robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
-        self._install_camera_gate()
-        self._index_collision_geoms()
         self._env.set_init_state(self._load_init_states()[init_state])
         # Scene perturbations act here: after set_init_state (which overwrites qpos) and before settling.
         for hook in [*self._reset_hooks, *options.get("scene_hooks", ())]:
@@ -393,6 +318,13 @@ class LiberoTaskEnv(gym.Env):
         if ctx is not None:
             ctx.gl_ctx.make_current()
         return ctx
+
+    def _adopt_new_model(self) -> None:
+        """What a newly compiled model needs once: its parameters saved, the camera gate, the geom index."""
+        self._pristine = ModelSnapshot(self.model)
+        self._textures.forget()
+        self._install_camera_gate()  # a hard reset rebuilds robosuite's observables
+        self._index_collision_geoms()
 
     def _undo_scene_edits(self) -> None:
         """Put the model back as the last hard reset left it: what the previous episode's perturbations wrote."""

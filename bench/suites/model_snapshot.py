@@ -52,10 +52,6 @@ class ModelSnapshot:
                 if isinstance(v := getattr(struct, f), np.ndarray | int | float)
             }
 
-    @property
-    def nbytes(self) -> int:
-        return sum(a.nbytes for a in self._arrays.values())
-
     def restore(self, model: Any) -> None:
         for name, saved in self._arrays.items():
             np.copyto(getattr(model, name), saved)
@@ -82,9 +78,6 @@ class TextureJournal:
 
     def __init__(self) -> None:
         self._originals: dict[int, np.ndarray] = {}
-
-    def __len__(self) -> int:
-        return len(self._originals)
 
     @staticmethod
     def texels(model: Any, texture_id: int) -> np.ndarray:
