@@ -50,6 +50,7 @@ class _RunPlan:
     policy: Policy
     episodes: list[EpisodeSpec]
     out: Path
+    note: str | None = None  # said before the run starts (official variants: coverage, what was left out)
 
 
 def _parse_task_ids(text: str) -> tuple[int, ...]:
@@ -87,6 +88,7 @@ def _plan_run(
     levels: str = "1-5",
     variants: int = 1,
     grid: str | None = None,
+    official: _OfficialOptions | None = None,
 ) -> _RunPlan:
     """Check every input, cheapest first; nothing is written here."""
     from tlcbench.bench.episodes import RunSpec
@@ -105,6 +107,7 @@ def _plan_run(
         suite = SUITES.get(suite_name)
     except (UnknownNameError, PluginLoadError, OSError) as exc:
         _fail(str(exc))
+    official_fields = _check_official(suite, official or _OfficialOptions(), perturb, grid)
     try:
         spec = RunSpec(
             policy=policy_name,
@@ -118,8 +121,12 @@ def _plan_run(
             levels=level_set,
             variants=variants,
             grid=grid,
+            **official_fields,
         )
         selected = spec.selected_tasks(suite)
+        note = None
+        if getattr(suite, "official", False):
+            selected, note = _official_selection(spec, suite)
     except ValueError as exc:
         _fail(str(exc))
     try:
@@ -138,7 +145,60 @@ def _plan_run(
             f"policy '{policy_name}' cannot run {task.suite} task {task.task_id} ({task.name}): {exc}; "
             f"tasks of {task.suite} it supports: {', '.join(map(str, supported)) or 'none'}"
         )
-    return _RunPlan(spec, suite, policy, spec.expand(suite, policy.identity), out)
+    return _RunPlan(spec, suite, policy, spec.expand(suite, policy.identity), out, note)
+
+
+@dataclass
+class _OfficialOptions:
+    """The selectors and protocol options of official-variant suites (LIBERO-plus), as given."""
+
+    category: str | None = None
+    sample: int | None = None
+    robot_init: str | None = None
+    prompt: str | None = None
+
+
+def _check_official(suite: Any, options: _OfficialOptions, perturb: str, grid: str | None) -> dict[str, Any]:
+    """RunSpec fields of an official-variant suite; refuses its options on other suites."""
+    from tlcbench.bench.registry import UnknownNameError
+
+    given = [f"--{k.replace('_', '-')}" for k, v in vars(options).items() if v is not None]
+    if not getattr(suite, "official", False):
+        if given:
+            _fail(f"{', '.join(given)} only apply to the official-variant suites (libero_plus_*)")
+        return {}
+    if perturb != "none" or grid is not None:
+        _fail(f"suite '{suite.name}' runs LIBERO-plus's own variants: leave out --perturb and --grid")
+    from tlcbench.bench.official import check_categories
+    from tlcbench.bench.suites.libero_plus import PROMPTS
+    from tlcbench.perturbations.liberoplus import ROBOT_INIT_MODES
+
+    robot_init, prompt = options.robot_init or "official", options.prompt or "clean"
+    if robot_init not in ROBOT_INIT_MODES:
+        _fail(str(UnknownNameError("--robot-init mode", robot_init, list(ROBOT_INIT_MODES))))
+    if prompt not in PROMPTS:
+        _fail(str(UnknownNameError("--prompt mode", prompt, list(PROMPTS))))
+    if options.sample is not None and options.sample < 1:
+        _fail(f"--sample must be at least 1, got {options.sample}")
+    try:
+        categories = check_categories(options.category) if options.category is not None else None
+    except (UnknownNameError, ValueError) as exc:
+        _fail(str(exc))
+    return {"categories": categories, "sample": options.sample, "robot_init": robot_init, "prompt": prompt}
+
+
+def _official_selection(spec: RunSpec, suite: Any) -> tuple[list[Any], str]:
+    """The variant tasks a run selects, and the line that says its coverage and what was left out."""
+    from tlcbench.bench.official import select_variants
+
+    if spec.episodes != 1:
+        raise ValueError(f"official variants run one episode each (init state 0), got --episodes {spec.episodes}")
+    selection = select_variants(spec, suite)
+    tasks = [suite.tasks(part)[v.index] for part, v in selection.variants]
+    note = f"{selection.coverage()} of {suite.name}"
+    if selection.left_out:
+        note += "; left out: " + "; ".join(f"{n:,} ({why})" for why, n in selection.left_out.items())
+    return tasks, note
 
 
 def _plan_perturbations(
@@ -250,6 +310,8 @@ def _execute(plan: _RunPlan, options: ExecutionOptions) -> None:
     with store:
         todo = [e for e in plan.episodes if e.key not in done]
         err = Console(stderr=True)
+        if plan.note:
+            err.print(plan.note, highlight=False)
         err.print(
             f"run {run_id[:8]}: {len(plan.episodes)} episodes, {len(plan.episodes) - len(todo)} already finished, "
             f"{len(todo)} to run -> {plan.out}"
@@ -289,6 +351,16 @@ def _print_run_table(out: Path) -> None:
     try:
         records, _ = load_records([out])
     except ValueError:  # no record at all (nothing was selected): no table to show
+        return
+    from tlcbench.reports.coverage import coverage_line
+
+    coverage = coverage_line(records)
+    if coverage is not None:  # thousands of variants: the table by category, as LIBERO-plus reports them
+        from tlcbench.reports.layouts import success_layout
+        from tlcbench.reports.render import render_layout
+
+        typer.echo(render_layout(success_layout(records, "category"), "md", ci=False), nl=False)
+        typer.echo(coverage)
         return
     # Piped to a file or a log, rich would cut task names to 80 columns; a log has room for them.
     console = Console() if sys.stdout.isatty() else Console(width=250)
@@ -384,8 +456,42 @@ def run(
             rich_help_panel="Perturbations",
         ),
     ] = None,
+    category: Annotated[
+        str | None,
+        typer.Option(
+            help="libero_plus_* suites: variants of these categories only (camera,robot,language,light,background,"
+            "noise,layout).",
+            rich_help_panel="LIBERO-plus variants",
+        ),
+    ] = None,
+    sample: Annotated[
+        int | None,
+        typer.Option(
+            help="libero_plus_* suites: a deterministic sample of N variants, stratified by suite and category.",
+            rich_help_panel="LIBERO-plus variants",
+        ),
+    ] = None,
+    robot_init: Annotated[
+        str | None,
+        typer.Option(
+            help="libero_plus_* suites: official (as LIBERO-plus's eval: only the controller keeps the pose) or "
+            "held (the pose really holds) [default: official].",
+            rich_help_panel="LIBERO-plus variants",
+        ),
+    ] = None,
+    prompt: Annotated[
+        str | None,
+        typer.Option(
+            help="libero_plus_* suites: clean (the base instruction; language variants their rewrite) or leaky "
+            "(LIBERO-plus's file-name instruction) [default: clean].",
+            rich_help_panel="LIBERO-plus variants",
+        ),
+    ] = None,
 ) -> None:
-    """Run a policy on a suite; re-running the same command resumes where it stopped."""
+    """Run a policy on a suite; re-running the same command resumes where it stopped.
+
+    On a libero_plus_* suite a task is an official LIBERO-plus variant: --tasks takes indices of the official list.
+    """
     if grid is not None:
         from tlcbench.bench.perturbing import GRIDS
 
@@ -394,7 +500,7 @@ def run(
         episodes = episodes or preset.get("episodes")
     if suite is None:
         _fail("missing option --suite (see `tlcbench list suites`)")
-    episodes = episodes if episodes is not None else 5
+    episodes = episodes if episodes is not None else (1 if suite.startswith("libero_plus") else 5)
     out = out if out is not None else Path("runs") / f"{policy}-{suite}-seed{seed}"
     from tlcbench.bench.cli_execution import ExecutionOptions, execution_problem
 
@@ -403,9 +509,11 @@ def run(
     )
     if (problem := execution_problem(options)) is not None:
         _fail(problem)
+    official = _OfficialOptions(category, sample, robot_init, prompt)
     plan = _plan_run(
-        policy, checkpoint, suite, tasks, episodes, seed, max_steps, workers, out, perturb, levels, variants, grid
-    )
+        policy, checkpoint, suite, tasks, episodes, seed, max_steps, workers, out, perturb, levels, variants, grid,
+        official,
+    )  # fmt: skip
     _execute(plan, options)
 
 

@@ -8,7 +8,7 @@ import typer
 
 __all__ = ["register"]
 
-LIST_KINDS = ["suites", "policies", "perturbations"]
+LIST_KINDS = ["suites", "policies", "perturbations", "variants"]
 
 
 def _fail(message: str) -> NoReturn:
@@ -21,14 +21,23 @@ def _first_line(text: str | None) -> str:
     return lines[0] if lines else ""
 
 
-def list_(kind: Annotated[str, typer.Argument(help="suites, policies or perturbations", show_default=False)]) -> None:
-    """List the registered suites, policies or perturbations with a one-line description."""
+def list_(
+    kind: Annotated[str, typer.Argument(help="suites, policies, perturbations or variants", show_default=False)],
+    suite: Annotated[
+        str | None, typer.Option(help="variants: the libero_plus_* suite whose official variants to list.")
+    ] = None,
+    category: Annotated[str | None, typer.Option(help="variants: only these categories, e.g. camera,robot.")] = None,
+) -> None:
+    """List the registered suites, policies or perturbations with a one-line description, or a suite's variants."""
     import inspect
 
     from tlcbench.bench.registry import POLICIES, SUITES, UnknownNameError
 
     if kind not in LIST_KINDS:
         _fail(str(UnknownNameError("kind", kind, LIST_KINDS)))
+    if kind == "variants":
+        _list_variants(suite, category)
+        return
     if kind == "perturbations":
         _list_perturbations()
         return
@@ -65,6 +74,37 @@ def _list_perturbations() -> None:
     widths = [max(len(r[i]) for r in rows) for i in range(3)]
     for row in rows:
         typer.echo("  ".join(f"{v:<{w}}" for v, w in zip(row, widths, strict=False)) + "  " + row[3])
+
+
+def _list_variants(suite_name: str | None, category: str | None) -> None:
+    """Index, name, category, parameters and whether it runs here, for each official variant of a suite."""
+    import json
+
+    from tlcbench.bench.official import check_categories
+    from tlcbench.bench.registry import SUITES, UnknownNameError
+    from tlcbench.bench.suites.libero_plus import ASSETS_REASON
+    from tlcbench.bench.suites.libero_plus_variants import LiberoPlusDataError
+
+    official = [n for n in SUITES.names() if getattr(SUITES.get(n), "official", False)]
+    if suite_name is None:
+        _fail(f"`list variants` needs --suite, one of: {', '.join(official)}")
+    if suite_name not in official:
+        _fail(str(UnknownNameError("official-variant suite", suite_name, official)))
+    try:
+        categories = check_categories(category) if category is not None else None
+        suite = SUITES.get(suite_name)
+        rows = [("suite", "index", "name", "category", "parameters", "runs here")]
+        for part in suite.parts:
+            for v in suite.variants(part):
+                if categories is None or v.category in categories:
+                    runs = "no: needs assets" if v.needs_assets else "yes"
+                    rows.append((part, str(v.index), v.name, v.category, json.dumps(v.params), runs))
+    except (UnknownNameError, ValueError, LiberoPlusDataError) as exc:
+        _fail(str(exc))
+    for row in rows:
+        typer.echo("\t".join(row))
+    runnable = sum(r[5] == "yes" for r in rows[1:])
+    typer.echo(f"{len(rows) - 1:,} variants, {runnable:,} run here; the others: {ASSETS_REASON}", err=True)
 
 
 def register(app: typer.Typer) -> None:

@@ -108,8 +108,11 @@ def _layout(records: list[dict[str, Any]], by: LayoutBy, vs: str | None = None, 
 def table(
     runs: RunsArgument,
     by: Annotated[
-        Literal["suite", "group", "level", "task"],
-        typer.Option(help="Columns of suites (Table 2), perturbation groups (Table 3) or levels; or a row per task."),
+        Literal["suite", "group", "category", "level", "task"],
+        typer.Option(
+            help="Columns of suites (Table 2), perturbation groups (Table 3; 'category' for LIBERO-plus variants, "
+            "the same columns) or levels; or a row per task."
+        ),
     ] = "suite",
     fmt: Annotated[Literal["md", "latex", "csv"], typer.Option("--format", help="Output format.")] = "md",
     ci: Annotated[bool, typer.Option("--ci", help="Add Wilson 95% intervals.")] = False,
@@ -123,10 +126,13 @@ def table(
     The Total column is pooled over episodes, not the mean of the columns (ask for that with --mean).
     Error episodes are counted apart, never as failures.
     """
+    from tlcbench.reports.coverage import coverage_line
     from tlcbench.reports.render import render_layout
 
     _, records = _load(runs, suite, group)
     typer.echo(render_layout(_layout(records, by, vs, mean), fmt, ci=ci), nl=False)
+    if (coverage := coverage_line(records)) is not None:
+        typer.echo(coverage, err=fmt == "csv")  # a CSV stays a table
 
 
 def plot(

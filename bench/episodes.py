@@ -53,9 +53,14 @@ class PerturbationSpec:
     name: str = "none"
     level: int = 0  # 0 = unperturbed, 1..5 = severity
     variant_index: int = 0  # several draws of the same perturbation and level
+    # Parameters per composed part that a suite fixed (LIBERO-plus's official variants): nothing is drawn.
+    params: Mapping[str, Any] | None = field(default=None, hash=False)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"group": self.group, "name": self.name, "level": self.level, "variant_index": self.variant_index}
+        out = {"group": self.group, "name": self.name, "level": self.level, "variant_index": self.variant_index}
+        if self.params is not None:  # only then: the identities of drawn perturbations stay as they were
+            out["params"] = self.params
+        return out
 
     @property
     def parts(self) -> tuple[str, ...]:
@@ -80,9 +85,11 @@ class EpisodeSpec:
     max_steps: int
     policy: PolicyIdentity
     image_size: int = 224
+    # An official benchmark variant (LIBERO-plus): its name, category, base task and protocol options.
+    official: Mapping[str, Any] | None = field(default=None, hash=False)
 
     def _outcome_fields(self) -> dict[str, Any]:
-        return {
+        fields = {
             "suite": self.suite,
             "task_id": self.task_id,
             "task_name": self.task_name,
@@ -93,6 +100,9 @@ class EpisodeSpec:
             "max_steps": self.max_steps,
             "image_size": self.image_size,
         }
+        if self.official is not None:
+            fields["official"] = self.official
+        return fields
 
     @property
     def variant(self) -> str:
@@ -110,9 +120,17 @@ class EpisodeSpec:
         return _digest({"variant": self.variant, "policy": policy})
 
     def seeds(self) -> tuple[np.random.SeedSequence, np.random.SeedSequence, np.random.SeedSequence]:
-        """Independent (env, perturbation, policy) seed sequences, a function of the run seed and the variant."""
+        """Independent (env, perturbation, policy) seed sequences, a function of the run seed and the variant.
+
+        An official variant takes its env and policy seeds from the unperturbed episode of its base task (the same
+        fixture placement and policy noise): it differs from that episode only by its perturbation, so the two
+        pair exactly.
+        """
         root = np.random.SeedSequence(entropy=self.seed, spawn_key=(int(self.variant[:8], 16),))
         env, perturbation, policy = root.spawn(3)
+        base = (self.official or {}).get("base_variant")
+        if base is not None:
+            env, _, policy = np.random.SeedSequence(entropy=self.seed, spawn_key=(int(base[:8], 16),)).spawn(3)
         return env, perturbation, policy
 
     def env_seed(self) -> int:
@@ -138,6 +156,11 @@ class RunSpec:
     levels: tuple[int, ...] = (1, 2, 3, 4, 5)
     variants: int = 1
     grid: str | None = None  # a named grid (bench.perturbing.GRIDS) instead of perturbations x levels x variants
+    # Official-variant suites (LIBERO-plus) only; None elsewhere, and then absent from the identity.
+    categories: tuple[str, ...] | None = None  # only variants of these categories
+    sample: int | None = None  # a stratified sample of this many variants
+    robot_init: str | None = None  # official | held
+    prompt: str | None = None  # clean | leaky
 
     def __post_init__(self) -> None:
         if not 1 <= self.episodes <= MAX_EPISODES:
@@ -175,7 +198,11 @@ class RunSpec:
             "levels": list(self.levels),
             "variants": self.variants,
             "grid": self.grid,
-        }
+        } | {k: v for k, v in self._official_options().items() if v is not None}
+
+    def _official_options(self) -> dict[str, Any]:
+        categories = None if self.categories is None else list(self.categories)
+        return {"categories": categories, "sample": self.sample, "robot_init": self.robot_init, "prompt": self.prompt}
 
     def perturbation_cells(self) -> list[PerturbationSpec]:
         """What every (task, init state) meets: each choice at each level, `variants` times; or the grid's cells."""
@@ -213,7 +240,11 @@ class RunSpec:
 
     def expand(self, suite: SuiteLike, policy: PolicyIdentity) -> list[EpisodeSpec]:
         """Every episode of the run, in a deterministic order: suite part, task (as selected), init state,
-        perturbation cell."""
+        perturbation cell. On an official-variant suite: one episode per selected variant (`expand_official`)."""
+        if getattr(suite, "official", False):
+            from tlcbench.bench.official import expand_official
+
+            return expand_official(self, suite, policy)
         cells = self.perturbation_cells()
         return [
             EpisodeSpec(

@@ -106,7 +106,10 @@ class Worker:
         return record
 
     def _env_for(self, spec: EpisodeSpec) -> Any:
-        key = (spec.suite, spec.task_id, spec.max_steps, spec.image_size)
+        # Tasks that share a scene (the official variants of one base task) share the env: soft resets apply.
+        scene = getattr(self.suite, "scene_key", None)
+        where = scene(spec.suite, spec.task_id) if scene is not None else (spec.suite, spec.task_id)
+        key = (where, spec.max_steps, spec.image_size)
         if self._env is None or key != self._env_for_key:
             self._drop_env()
             cameras = tuple(self.policy.cameras)

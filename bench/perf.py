@@ -376,3 +376,23 @@ def observation_costs(frames: int, size: int) -> Iterator[tuple[str, int, float]
                     edit.transform(image, "image")
                     times.append((time.perf_counter() - start) * 1000)
                 yield name, level, statistics.median(times)
+    yield from _liberoplus_noise_costs(env, image, frames)
+
+
+def _liberoplus_noise_costs(env: Any, image: np.ndarray, frames: int) -> Iterator[tuple[str, int, float]]:
+    """The same for LIBERO-plus's official corruptions at its ten severities (`_noise_1` .. `_noise_50`)."""
+    from tlcbench.perturbations.liberoplus import LiberoPlusNoise
+    from tlcbench.perturbations.liberoplus_noise import noise_kind, noise_params
+
+    for m in range(1, 51):
+        kind, severity = noise_kind(m)
+        params = {"kind": kind, "severity": severity, "corruption": noise_params(kind, severity), "seed": m}
+        edit = LiberoPlusNoise(env, params)
+        edit.transform(image, "image")  # warm-up: per-parameter caches
+        times = []
+        for step in range(frames):
+            edit.steps_since_reset = step  # a new frame's random draws, as in an episode
+            start = time.perf_counter()
+            edit.transform(image, "image")
+            times.append((time.perf_counter() - start) * 1000)
+        yield f"liberoplus {kind}", severity, statistics.median(times)

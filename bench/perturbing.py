@@ -36,7 +36,9 @@ def group_members() -> dict[str, list[str]]:
     """Group -> its perturbation names (plugins included), groups in the paper's order first."""
     members: dict[str, list[str]] = {}
     for name in PERTURBATIONS.names():
-        members.setdefault(PERTURBATIONS.get(name).group, []).append(name)
+        cls = PERTURBATIONS.get(name)
+        if getattr(cls, "selectable", True):  # fixed-parameter ones (official variants) come with their suite
+            members.setdefault(cls.group, []).append(name)
     ordered = [g for g in GROUP_ORDER if g in members] + sorted(set(members) - set(GROUP_ORDER))
     return {g: sorted(members[g]) for g in ordered}
 
@@ -56,7 +58,7 @@ def resolve_selection(text: str) -> tuple[PerturbationChoice, ...]:
             part = part.strip()
             if part in members:
                 parts.append(members[part])
-            elif part in PERTURBATIONS:
+            elif part in PERTURBATIONS and getattr(PERTURBATIONS.get(part), "selectable", True):
                 parts.append([part])
             else:
                 valid = [*members, *(n for names in members.values() for n in names), "all", "none"]
@@ -95,6 +97,17 @@ def draw_params(names: Sequence[str], level: int, seed: np.random.SeedSequence) 
     children = seed.spawn(len(names))
     pairs = zip(names, children, strict=True)
     return [PERTURBATIONS.get(n).draw(np.random.default_rng(child), level) for n, child in pairs]
+
+
+def episode_params(perturbation: Any, seed: np.random.SeedSequence) -> list[dict[str, Any]]:
+    """The parameters of an episode's perturbations: drawn from its seed, or fixed by its suite (official
+    variants) and completed with what is random per episode (`bind`), each part from its own child seed."""
+    names = perturbation.parts
+    if perturbation.params is None:
+        return draw_params(names, perturbation.level, seed)
+    children = seed.spawn(len(names))
+    pairs = zip(names, children, strict=True)
+    return [PERTURBATIONS.get(n).bind(dict(perturbation.params[n]), np.random.default_rng(c)) for n, c in pairs]
 
 
 def wrap(env: Any, names: Sequence[str], params: Sequence[dict[str, Any]]) -> Any:

@@ -72,7 +72,7 @@ def _base_record(spec: EpisodeSpec) -> dict[str, Any]:
         "wall_s": 0.0,
         "sim_s": 0.0,
         "policy_s": 0.0,
-    }
+    } | ({"official": dict(spec.official)} if spec.official is not None else {})
 
 
 def _never() -> bool:
@@ -107,9 +107,9 @@ def _perturbed(env: Any, spec: EpisodeSpec, seed: np.random.SeedSequence, record
     names = spec.perturbation.parts
     if not names:
         return env
-    from tlcbench.bench.perturbing import draw_params, wrap
+    from tlcbench.bench.perturbing import episode_params, wrap
 
-    params = draw_params(names, spec.perturbation.level, seed)
+    params = episode_params(spec.perturbation, seed)
     record["perturbation"]["params"] = params[0] if len(names) == 1 else dict(zip(names, params, strict=True))
     return wrap(env, names, params)
 

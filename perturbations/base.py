@@ -58,6 +58,8 @@ class Perturbation(gym.Wrapper):
     name: ClassVar[str] = ""
     description: ClassVar[str] = ""
     levels: ClassVar[tuple[int, ...]] = LEVELS
+    # False for perturbations whose parameters a suite fixes (LIBERO-plus's official variants): not in --perturb.
+    selectable: ClassVar[bool] = True
 
     def __init__(self, env: gym.Env, params: dict[str, Any]) -> None:
         super().__init__(env)
@@ -67,6 +69,11 @@ class Perturbation(gym.Wrapper):
     def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
         """Concrete parameters for `level`, JSON-able (plain floats, ints, strings, lists)."""
         raise NotImplementedError
+
+    @classmethod
+    def bind(cls, params: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+        """Complete parameters a suite fixed with what is random per episode (default: nothing is)."""
+        return dict(params)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         return self.env.reset(seed=seed, options=options)

@@ -85,6 +85,9 @@ class Scene(Protocol):
     def resync_controller(self, joint_qpos: np.ndarray) -> None:
         """Make the controller hold `joint_qpos` as its new rest pose (after editing the arm joints)."""
 
+    def set_rest_pose_target(self, joint_qpos: np.ndarray) -> None:
+        """Give the controller's nullspace term a new rest pose without moving the arm (LIBERO-plus's robot init)."""
+
     def texture_texels(self, texture_id: int) -> np.ndarray:
         """The writable (height, width, channels) texels of a texture in `model.tex_data`.
 

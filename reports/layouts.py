@@ -43,8 +43,9 @@ __all__ = [
     "success_layout",
 ]
 
-LayoutBy = Literal["suite", "group", "level", "task"]
-BY_CHOICES: tuple[LayoutBy, ...] = ("suite", "group", "level", "task")
+LayoutBy = Literal["suite", "group", "category", "level", "task"]
+# "category" is "group" under LIBERO-plus's name for it (official variants carry their category as the group).
+BY_CHOICES: tuple[LayoutBy, ...] = ("suite", "group", "category", "level", "task")
 POOLED = "Total (pooled)"
 MEAN = "Mean (columns)"
 UNPERTURBED = "none"  # the perturbation group of an unperturbed episode
@@ -278,6 +279,7 @@ def success_layout(
     """
     if by not in BY_CHOICES:
         raise LayoutError(f"unknown layout '{by}'; valid: {', '.join(BY_CHOICES)}")
+    by = "group" if by == "category" else by
     records = list(records)
     if not records:
         raise LayoutError("no episode records to tabulate")

@@ -108,6 +108,8 @@ class LiberoTaskEnv(gym.Env):
         settle_steps: int = SETTLE_STEPS,
         max_steps: int | None = None,
         reuse_scene: bool = True,
+        bddl_file: str | None = None,
+        load_init_states: Callable[[], np.ndarray] | None = None,
     ) -> None:
         unknown = [c for c in cameras if c not in CAMERA_KEYS]
         if unknown:
@@ -121,6 +123,9 @@ class LiberoTaskEnv(gym.Env):
         self.settle_steps = settle_steps
         self.max_steps = max_steps if max_steps is not None else MAX_STEPS[suite]
         self.reuse_scene = reuse_scene
+        # Another scene of the task (a LIBERO-plus layout variant): its own BDDL file and init states.
+        self.bddl_file = bddl_file
+        self._load_init_states_from = load_init_states
         self._env: Any = None  # built lazily, inside the worker process that uses it
         self._init_states: np.ndarray | None = None
         self._render_next = False
@@ -139,12 +144,13 @@ class LiberoTaskEnv(gym.Env):
         super().reset(seed=seed)
         options = options or {}
         init_state = int(options.get("init_state", 0))
-        if not 0 <= init_state < N_INIT_STATES:
-            raise ValueError(f"init_state must be in 0..{N_INIT_STATES - 1}, got {init_state}")
         # A model just compiled is as a hard reset would leave it: its first episode needs no second compile.
         fresh = self._env is None
         if fresh:
             self._ensure_env()
+        n_states = len(self._load_init_states())
+        if not 0 <= init_state < n_states:
+            raise ValueError(f"init_state must be in 0..{n_states - 1}, got {init_state}")
         rebuild = bool(options.get("rebuild", False))
         # An episode that asked for a rebuild may leave edits a restore can't undo: the next one rebuilds too.
         hard = not self.reuse_scene or (not fresh and (rebuild or self._rebuild_next))
@@ -285,6 +291,9 @@ class LiberoTaskEnv(gym.Env):
         # Without this the OSC nullspace term pulls the joints back to the old rest pose.
         robot.controller.update_initial_joints(np.asarray(joint_qpos, dtype=float))
 
+    def set_rest_pose_target(self, joint_qpos: np.ndarray) -> None:
+        self._env.env.robots[0].controller.update_initial_joints(np.asarray(joint_qpos, dtype=float))
+
     def texture_texels(self, texture_id: int) -> np.ndarray:
         """Writable texels of a texture; the originals are kept and put back before the next episode."""
         return self._textures.edit(self.model, texture_id)
@@ -304,8 +313,9 @@ class LiberoTaskEnv(gym.Env):
     def _ensure_env(self) -> None:
         if self._env is not None:
             return
-        self._env = control_env(self.suite, self.task_id, self.cameras, self.image_size)
-        self._init_states = init_states(self.suite, self.task_id)
+        self._env = control_env(self.suite, self.task_id, self.cameras, self.image_size, bddl_file=self.bddl_file)
+        loader = self._load_init_states_from or (lambda: init_states(self.suite, self.task_id))
+        self._init_states = loader()
 
     def _make_gl_current(self) -> Any:
         """Make this env's GL context current; returns the render context (None when nothing renders).

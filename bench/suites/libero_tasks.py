@@ -70,15 +70,20 @@ def bddl_path(task: Any, root: str) -> str:
     return os.path.join(root, task.problem_folder, task.bddl_file)
 
 
-def control_env(suite: str, task_id: int, cameras: tuple[str, ...], image_size: int) -> Any:
-    """LIBERO's own env of a task (`ControlEnv`), rendering `cameras` on every step (none: no renderer at all)."""
+def control_env(
+    suite: str, task_id: int, cameras: tuple[str, ...], image_size: int, bddl_file: str | None = None
+) -> Any:
+    """LIBERO's own env of a task (`ControlEnv`), rendering `cameras` on every step (none: no renderer at all).
+
+    `bddl_file` builds another scene of the task instead (a LIBERO-plus layout variant's own BDDL)."""
     quiet_imports()
     from libero.libero import get_libero_path
     from libero.libero.envs.env_wrapper import ControlEnv
 
-    task = _libero_benchmark(suite).get_task(task_id)
+    if bddl_file is None:
+        bddl_file = bddl_path(_libero_benchmark(suite).get_task(task_id), get_libero_path("bddl_files"))
     return ControlEnv(
-        bddl_file_name=bddl_path(task, get_libero_path("bddl_files")),
+        bddl_file_name=bddl_file,
         use_camera_obs=bool(cameras),
         has_offscreen_renderer=bool(cameras),
         camera_names=list(cameras) or ["agentview"],

@@ -138,7 +138,7 @@ def test_list_suites_policies_and_perturbations(tmp_path: Path) -> None:
     unknown = tlcbench("list", "suite", cwd=tmp_path)
     assert unknown.returncode == 2
     assert error_line(unknown) == (
-        "error: unknown kind 'suite'; did you mean 'suites'? valid: suites, policies, perturbations"
+        "error: unknown kind 'suite'; did you mean 'suites'? valid: suites, variants, policies, perturbations"
     )
 
 

@@ -1,0 +1,113 @@
+"""Runs over official benchmark variants (LIBERO-plus): which variants a run selects, and its episodes.
+
+`--tasks` picks variants by their index in the official list, `--category` by the group their name belongs to,
+`--sample N` a stratified sample; variants that cannot run here (they need LIBERO-plus's assets zip) are left out
+and counted. Episodes are ordered so that the variants of one base task follow each other: a worker then reuses
+its compiled scene for all of them::
+
+    selection = select_variants(spec, SUITES.get("libero_plus_goal"))
+    selection.variants, selection.left_out      # [(part, Variant), ...], {"reason": count}
+    episodes = expand_official(spec, suite, policy_identity)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from tlcbench.bench.episodes import NO_PERTURBATION, EpisodeSpec, PerturbationSpec, RunSpec
+from tlcbench.bench.registry import UnknownNameError
+from tlcbench.bench.suites.libero_plus import ASSETS_REASON, LiberoPlusSuite, sample_variants
+from tlcbench.bench.suites.libero_plus_variants import CATEGORIES, Variant
+from tlcbench.policies.base import PolicyIdentity
+
+__all__ = ["Selection", "check_categories", "expand_official", "select_variants"]
+
+
+@dataclass
+class Selection:
+    """The variants a run selects that can run here, and how many were left out, per reason."""
+
+    variants: list[tuple[str, Variant]] = field(default_factory=list)  # (suite part, variant)
+    left_out: dict[str, int] = field(default_factory=dict)
+    total: int = 0  # variants of the suite's parts, before any selection
+
+    def coverage(self) -> str:
+        return f"{len(self.variants):,} of {self.total:,} variants"
+
+
+def check_categories(text: str) -> tuple[str, ...]:
+    """`camera,robot` -> ("camera", "robot"); UnknownNameError naming the seven categories."""
+    chosen = tuple(c.strip() for c in text.split(",") if c.strip())
+    for category in chosen:
+        if category not in CATEGORIES:
+            raise UnknownNameError("category", category, list(CATEGORIES))
+    if not chosen:
+        raise ValueError(f"--category takes categories such as camera,robot; valid: {', '.join(CATEGORIES)}")
+    return chosen
+
+
+def select_variants(spec: RunSpec, suite: LiberoPlusSuite) -> Selection:
+    selection = Selection()
+    chosen: list[Variant] = []
+    parts = {}
+    for part in suite.parts:
+        variants = suite.variants(part)
+        selection.total += len(variants)
+        ids = (spec.tasks or {}).get(part)
+        if ids is not None:
+            for i in ids:
+                if not 0 <= i < len(variants):
+                    raise ValueError(f"variant index {i} out of range for {part}: valid 0..{len(variants) - 1}")
+            variants = tuple(variants[i] for i in ids)
+        if spec.categories is not None:
+            variants = tuple(v for v in variants if v.category in spec.categories)
+        for v in variants:
+            if v.needs_assets:
+                selection.left_out[ASSETS_REASON] = selection.left_out.get(ASSETS_REASON, 0) + 1
+            else:
+                chosen.append(v)
+                parts[(v.part, v.index)] = part
+    if spec.sample is not None:
+        chosen = sample_variants(chosen, spec.sample, spec.seed)
+    selection.variants = [(parts[(v.part, v.index)], v) for v in chosen]
+    return selection
+
+
+def _scene_order(suite: LiberoPlusSuite, part: str, v: Variant) -> tuple[Any, ...]:
+    # Base scenes first, grouped by base task (a worker reuses one compiled scene for them), then layouts.
+    return (suite.parts.index(part), v.category == "layout", suite.scene_key(part, v.index), v.index)
+
+
+def expand_official(spec: RunSpec, suite: Any, policy: PolicyIdentity) -> list[EpisodeSpec]:
+    """One episode per selected variant, at init state 0, ordered so that variants sharing a scene are adjacent."""
+    if spec.episodes != 1:
+        raise ValueError(f"official variants run one episode each (init state 0), got --episodes {spec.episodes}")
+    robot_init, prompt = spec.robot_init or "official", spec.prompt or "clean"
+    episodes = []
+    for part, v in sorted(select_variants(spec, suite).variants, key=lambda pv: _scene_order(suite, *pv)):
+        group, name, params = suite.variant_perturbation(part, v.index, robot_init, prompt)
+        base = suite.base_task(part, v.index)
+        max_steps = spec.max_steps if spec.max_steps is not None else suite.max_steps(part)
+        # The unperturbed episode `tlcbench run --suite <base suite> --episodes 1` runs: the variant's pair.
+        unperturbed = EpisodeSpec(
+            base.suite, base.task_id, base.name, base.instruction, 0, NO_PERTURBATION, spec.seed, max_steps, policy,
+            spec.image_size,
+        )  # fmt: skip
+        episodes.append(
+            EpisodeSpec(
+                suite=part,
+                task_id=v.index,
+                task_name=v.name,
+                instruction=base.instruction,
+                init_state=0,
+                perturbation=PerturbationSpec(group=group, name=name, params=params),
+                seed=spec.seed,
+                max_steps=max_steps,
+                policy=policy,
+                image_size=spec.image_size,
+                official=suite.official_fields(part, v.index, robot_init, prompt)
+                | {"max_steps": max_steps, "base_variant": unperturbed.variant},
+            )
+        )
+    return episodes

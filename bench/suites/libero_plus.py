@@ -1,0 +1,216 @@
+"""The `libero_plus_*` suites: LIBERO-plus's official variants, one task each, in the official order.
+
+A variant resolves to its base LIBERO task, the scene to build (the base scene, or a layout variant's own BDDL and
+init state) and the perturbations that re-create it, with LIBERO-plus's parameters fixed by its name::
+
+    suite = SUITES.get("libero_plus_goal")
+    suite.tasks("libero_plus_goal")[17]                           # a TaskInfo named after the variant
+    suite.variant_perturbation("libero_plus_goal", 17, "official", "clean")   # its PerturbationSpec
+
+Protocol as LIBERO-plus: one episode per variant, init state 0, 10 settle steps; the step limits are tlcbench's.
+Variants of one base task share a worker's compiled scene (`scene_key`): camera, robot, noise and language variants
+change only model parameters, images or text, so soft resets apply; a layout variant has a scene of its own.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache, partial
+from typing import Any, ClassVar
+
+import numpy as np
+
+from tlcbench.bench.suites.libero import CAMERA_KEYS, MAX_STEPS, LiberoTaskEnv
+from tlcbench.bench.suites.libero_plus_poses import agentview_pose, robot_init_qpos
+from tlcbench.bench.suites.libero_plus_variants import (
+    DEFAULT_VIEW,
+    Variant,
+    leaky_instruction,
+    load_pruned_init,
+    official_variants,
+    package_root,
+    read_bddl,
+    variant_instruction,
+)
+from tlcbench.bench.suites.libero_tasks import suite_tasks
+from tlcbench.perturbations.liberoplus import ROBOT_INIT_MODES
+from tlcbench.perturbations.liberoplus_noise import noise_kind, noise_params
+from tlcbench.policies.base import TaskInfo
+
+__all__ = ["PROMPTS", "LiberoPlusSuite", "sample_variants"]
+
+PROMPTS = ("clean", "leaky")
+BENCHMARK = "libero_plus"
+ASSETS_REASON = "they need LIBERO-plus's assets zip (light scenes, texture scenes, new objects)"
+
+
+def _problem_class(bddl_text: str) -> str:
+    head = bddl_text[bddl_text.index("(problem") + len("(problem") :]
+    return head.split(")")[0].strip()
+
+
+@cache
+def _base_problem(part: str, base_task: str) -> str:
+    return _problem_class(read_bddl(f"bddl_files/{part}/{base_task}.bddl"))
+
+
+@dataclass(frozen=True)
+class LiberoPlusSuite:
+    """LIBERO-plus's official variants of some LIBERO suites; part `libero_plus_x` perturbs `libero_x`."""
+
+    name: str
+    parts: tuple[str, ...]
+    description: str
+    cameras: ClassVar[tuple[str, ...]] = tuple(CAMERA_KEYS)
+    official: ClassVar[bool] = True  # its tasks are official variants with fixed perturbations
+
+    @staticmethod
+    def base_part(part: str) -> str:
+        return part.replace("libero_plus_", "libero_", 1)
+
+    def variants(self, part: str) -> tuple[Variant, ...]:
+        return official_variants(self.base_part(part))
+
+    def variant(self, part: str, index: int) -> Variant:
+        return self.variants(part)[index]
+
+    def tasks(self, part: str) -> tuple[TaskInfo, ...]:
+        return _variant_tasks(part, self.base_part(part))
+
+    def max_steps(self, part: str) -> int:
+        return MAX_STEPS[self.base_part(part)]
+
+    def base_task(self, part: str, index: int) -> TaskInfo:
+        base = self.base_part(part)
+        name = self.variant(part, index).base_task
+        return next(t for t in suite_tasks(base) if t.name == name)
+
+    def scene_key(self, part: str, index: int) -> tuple[Any, ...]:
+        """Variants with equal keys share one compiled scene."""
+        variant = self.variant(part, index)
+        if variant.category == "layout":
+            return (part, "variant", index)
+        return (part, "base", self.base_task(part, index).task_id)
+
+    def make_env(self, part: str, index: int, **kwargs: Any) -> LiberoTaskEnv:
+        variant = self.variant(part, index)
+        if variant.needs_assets:
+            raise ValueError(f"variant {index} of {part} ({variant.name}): {ASSETS_REASON}")
+        base = self.base_task(part, index)
+        if variant.category == "layout":
+            kwargs["bddl_file"] = str(package_root() / variant.scene_bddl)
+            kwargs["load_init_states"] = partial(load_pruned_init, variant.init_file)
+        return LiberoTaskEnv(self.base_part(part), base.task_id, **kwargs)
+
+    def variant_perturbation(self, part: str, index: int, robot_init: str, prompt: str) -> tuple[str, str, dict]:
+        """(group, name, params per composed part) that re-create variant `index` of `part`."""
+        if robot_init not in ROBOT_INIT_MODES:
+            raise ValueError(f"--robot-init must be one of {', '.join(ROBOT_INIT_MODES)}, got '{robot_init}'")
+        if prompt not in PROMPTS:
+            raise ValueError(f"--prompt must be one of {', '.join(PROMPTS)}, got '{prompt}'")
+        v = self.variant(part, index)
+        parts: dict[str, dict[str, Any]] = {}
+        if "view" in v.params or v.category == "layout":
+            # Every LIBERO-plus scene gets its agentview from the formula (layouts: the default view, rounded).
+            view = list(v.params.get("view", DEFAULT_VIEW))
+            pose = agentview_pose(_base_problem(self.base_part(part), v.base_task), view)
+            parts["liberoplus_camera"] = {
+                "camera": "agentview",
+                "view": view,
+                "pos": list(pose.pos),
+                "quat": list(pose.normalised_quat()),
+            }
+        if v.category == "robot":
+            k = v.params["initstate"]
+            parts["liberoplus_robot"] = {"initstate": k, "joints": robot_init_qpos(k), "mode": robot_init}
+        if v.category == "noise":
+            kind, severity = noise_kind(v.params["noise"])
+            parts["liberoplus_noise"] = {
+                "noise": v.params["noise"],
+                "kind": kind,
+                "severity": severity,
+                "corruption": noise_params(kind, severity),
+                "cameras": ["image"],  # agentview only, as LIBERO-plus
+            }
+        if v.category == "layout":
+            parts["liberoplus_layout"] = {**v.params, "bddl": v.scene_bddl, "init_file": v.init_file}
+        if v.category == "language":
+            parts["liberoplus_language"] = {"instruction": variant_instruction(v), "source": "variant"}
+        elif prompt == "leaky":
+            parts["liberoplus_language"] = {"instruction": leaky_instruction(v), "source": "leaky"}
+        return v.category, "+".join(parts), parts
+
+    def official_fields(self, part: str, index: int, robot_init: str, prompt: str) -> dict[str, Any]:
+        """What every record of the variant carries about it (stable: part of the episode's identity)."""
+        v = self.variant(part, index)
+        base = self.base_task(part, index)
+        return {
+            "benchmark": BENCHMARK,
+            "variant": v.name,
+            "index": v.index,
+            "suite_variants": len(self.variants(part)),  # how many the suite has: tables say their coverage
+            "category": v.category,
+            "kind": v.kind,
+            "name_params": v.params,
+            "base_suite": base.suite,
+            "base_task_id": base.task_id,
+            "robot_init": robot_init,
+            "prompt": prompt,
+        }
+
+
+@cache
+def _variant_tasks(part: str, base_part: str) -> tuple[TaskInfo, ...]:
+    bases = {t.name: t for t in suite_tasks(base_part)}
+    tasks = []
+    for v in official_variants(base_part):
+        b = bases[v.base_task]
+        tasks.append(TaskInfo(part, v.index, v.name, b.instruction, b.goal, b.objects, b.fixtures))
+    return tuple(tasks)
+
+
+def sample_variants(variants: Sequence[Variant], n: int, seed: int) -> list[Variant]:
+    """A deterministic sample of `n` variants stratified by suite and category (a function of n and seed).
+
+    Each (suite, category) stratum gets a share proportional to its size (largest remainders break ties); inside
+    a stratum the variants are taken in the order of a permutation seeded by (seed, suite, category).
+    """
+    if n < 1:
+        raise ValueError(f"--sample must be at least 1, got {n}")
+    strata: dict[tuple[str, str], list[Variant]] = {}
+    for v in variants:
+        strata.setdefault((v.part, v.category), []).append(v)
+    total = sum(len(s) for s in strata.values())
+    n = min(n, total)
+    quotas = {k: n * len(s) / total for k, s in strata.items()}
+    counts = {k: int(q) for k, q in quotas.items()}
+    order = sorted(strata, key=lambda k: (-(quotas[k] - counts[k]), k))
+    for k in order[: n - sum(counts.values())]:
+        counts[k] += 1
+    chosen: list[Variant] = []
+    for (part, category), members in strata.items():
+        rng = np.random.default_rng([seed, zlib.crc32(f"{part}/{category}".encode())])
+        picked = rng.permutation(len(members))[: counts[(part, category)]]
+        chosen.extend(members[i] for i in sorted(picked))
+    return sorted(chosen, key=lambda v: (v.part, v.index))
+
+
+LiberoPlusSpatial = LiberoPlusSuite(
+    "libero_plus_spatial", ("libero_plus_spatial",), "LIBERO-plus: 2,402 official variants of libero_spatial"
+)
+LiberoPlusObject = LiberoPlusSuite(
+    "libero_plus_object", ("libero_plus_object",), "LIBERO-plus: 2,518 official variants of libero_object"
+)
+LiberoPlusGoal = LiberoPlusSuite(
+    "libero_plus_goal", ("libero_plus_goal",), "LIBERO-plus: 2,591 official variants of libero_goal"
+)
+LiberoPlus10 = LiberoPlusSuite(
+    "libero_plus_10", ("libero_plus_10",), "LIBERO-plus: 2,519 official variants of libero_10"
+)
+LiberoPlusAll = LiberoPlusSuite(
+    "libero_plus",
+    ("libero_plus_object", "libero_plus_spatial", "libero_plus_goal", "libero_plus_10"),
+    "LIBERO-plus: all 10,030 official variants of the paper's four suites",
+)

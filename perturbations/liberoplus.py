@@ -1,0 +1,169 @@
+"""LIBERO-plus's official variants as perturbations: fixed parameters read from a variant's name, never drawn.
+
+The `libero_plus_*` suites give each official variant its parameters (`bench/suites/libero_plus.py`); these classes
+only apply them, so an official episode is recorded, replayed and tabulated like any other. They are not offered
+by `--perturb` (`selectable = False`): their parameters come from the variant, not from a level.
+
+- `AgentviewPose`: the agentview pose LIBERO-plus computes for the variant's view (every LIBERO-plus scene has one:
+  even an unperturbed view is rounded to 4 decimals);
+- `RobotInitPose`: the arm's `initstate_k` pose, `official` (as LIBERO-plus's evaluation leaves it: the init state
+  restores the recorded arm pose, only the controller's nullspace target keeps the new one) or `held` (the arm is
+  put in that pose after the init state and the controller re-synced, so the pose really holds);
+- `LiberoPlusNoise`: one of LIBERO-plus's five corruptions at one of its ten severities, on the agentview image
+  after reset and every step, seeded per episode and step (LIBERO-plus's own is unseeded);
+- `FixedInstruction`: the instruction given to the policy (a language variant's rewrite, or LIBERO-plus's
+  file-name instruction with `--prompt leaky`);
+- `LayoutVariant`: the variant's own BDDL and init state build the scene; it records where the objects start.
+
+>>> params = {"camera": "agentview", "view": [11, 15, 100, 0, 0], "pos": [0.4186, 0.0814, 1.7532],
+...           "quat": [0.6048, 0.197, 0.239, 0.7337]}
+>>> AgentviewPose.group, AgentviewPose.selectable
+('camera', False)
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import mujoco
+import numpy as np
+
+from tlcbench.perturbations.base import InstructionEdit, ObservationEdit, SceneEdit
+from tlcbench.perturbations.liberoplus_noise import corrupt
+from tlcbench.perturbations.scene import Scene
+
+__all__ = ["ROBOT_INIT_MODES", "AgentviewPose", "FixedInstruction", "LayoutVariant", "LiberoPlusNoise", "RobotInitPose"]
+
+ROBOT_INIT_MODES = ("official", "held")
+
+
+def _fixed(cls: type) -> Any:
+    raise TypeError(f"{cls.__name__} takes the parameters of an official LIBERO-plus variant; it draws none")
+
+
+class AgentviewPose(SceneEdit):
+    """The agentview camera put at an absolute pose (pos, quat wxyz normalised); the wrist camera is untouched."""
+
+    group: ClassVar[str] = "camera"
+    name: ClassVar[str] = "liberoplus_camera"
+    description: ClassVar[str] = "LIBERO-plus's agentview pose of an official variant"
+    selectable: ClassVar[bool] = False
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
+        return _fixed(cls)
+
+    def apply(self, scene: Scene) -> dict[str, Any]:
+        m = scene.model
+        cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, self.params["camera"])
+        if cid < 0:
+            raise ValueError(f"scene has no camera '{self.params['camera']}'; cameras: {scene.camera_names()}")
+        m.cam_pos[cid] = self.params["pos"]
+        m.cam_quat[cid] = self.params["quat"]
+        scene.forward()
+        return {"camera_pos": [float(v) for v in m.cam_pos[cid]], "camera_quat": [float(v) for v in m.cam_quat[cid]]}
+
+
+class RobotInitPose(SceneEdit):
+    """The arm's LIBERO-plus init pose `joints`, in mode `official` (nullspace target only) or `held`."""
+
+    group: ClassVar[str] = "robot"
+    name: ClassVar[str] = "liberoplus_robot"
+    description: ClassVar[str] = "LIBERO-plus's robot init pose of an official variant (official or held)"
+    selectable: ClassVar[bool] = False
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
+        return _fixed(cls)
+
+    def apply(self, scene: Scene) -> dict[str, Any]:
+        mode = self.params["mode"]
+        if mode not in ROBOT_INIT_MODES:
+            raise ValueError(f"robot init mode must be one of {', '.join(ROBOT_INIT_MODES)}, got '{mode}'")
+        target = np.asarray(self.params["joints"], dtype=float)
+        idx = np.asarray(scene.robot_joint_qpos_indexes())
+        self._target = target
+        if mode == "held":
+            scene.data.qpos[idx] = target
+            scene.data.qvel[idx] = 0.0
+            scene.forward()
+            scene.resync_controller(target)
+        else:
+            scene.set_rest_pose_target(target)
+        return {"mode": mode, "joints_after_init": [float(v) for v in scene.data.qpos[idx]]}
+
+    def after_settle(self, scene: Any, measured: dict[str, Any]) -> None:
+        q = scene.data.qpos[np.asarray(scene.robot_joint_qpos_indexes())]
+        measured["joints_after_settle"] = [float(v) for v in q]
+        measured["distance_to_pose_rad"] = float(np.linalg.norm(q - self._target))
+
+
+class LiberoPlusNoise(ObservationEdit):
+    """A LIBERO-plus corruption (`kind`, `severity`, its parameters) of the agentview image, every frame.
+
+    The random part of a frame (blur angle, fog map, glass shuffle) comes from (`seed`, step), so a frame is the
+    same whichever frames before it were rendered (lazy or eager rendering, any policy).
+    """
+
+    group: ClassVar[str] = "noise"
+    name: ClassVar[str] = "liberoplus_noise"
+    description: ClassVar[str] = "LIBERO-plus's image corruption of an official variant (agentview)"
+    selectable: ClassVar[bool] = False
+    steps_since_reset = 0  # env steps since the last reset: which frame of the episode an image is
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
+        return _fixed(cls)
+
+    @classmethod
+    def bind(cls, params: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+        return {**params, "seed": int(rng.integers(2**31))}
+
+    def start_episode(self) -> None:
+        self.steps_since_reset = 0
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        self.steps_since_reset += 1
+        return super().step(action)
+
+    def transform(self, image: np.ndarray, camera: str) -> np.ndarray:
+        # Settle steps count too: the env steps them inside reset, so frame 0 is the one after settling.
+        rng = np.random.default_rng([int(self.params["seed"]), self.steps_since_reset])
+        return corrupt(image, self.params["kind"], self.params["corruption"], rng)
+
+
+class FixedInstruction(InstructionEdit):
+    """The policy is given `instruction` (`source`: the variant's rewrite, or LIBERO-plus's file-name text)."""
+
+    group: ClassVar[str] = "language"
+    name: ClassVar[str] = "liberoplus_language"
+    description: ClassVar[str] = "LIBERO-plus's instruction of an official variant"
+    selectable: ClassVar[bool] = False
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
+        return _fixed(cls)
+
+    def rewrite(self, instruction: str) -> str:
+        return str(self.params["instruction"])
+
+
+class LayoutVariant(SceneEdit):
+    """A layout variant's scene comes from its own BDDL and init state; this records where its objects start."""
+
+    group: ClassVar[str] = "layout"
+    name: ClassVar[str] = "liberoplus_layout"
+    description: ClassVar[str] = "LIBERO-plus's layout of an official variant (its own BDDL and init state)"
+    selectable: ClassVar[bool] = False
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
+        return _fixed(cls)
+
+    def apply(self, scene: Scene) -> dict[str, Any]:
+        m, d = scene.model, scene.data
+        starts = {}
+        for obj, joint in scene.movable_objects().items():
+            jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)
+            starts[obj] = [round(float(v), 5) for v in d.qpos[m.jnt_qposadr[jid] : m.jnt_qposadr[jid] + 3]]
+        return {"object_positions": starts}
