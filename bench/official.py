@@ -86,7 +86,7 @@ def expand_official(spec: RunSpec, suite: Any, policy: PolicyIdentity) -> list[E
     robot_init, prompt = spec.robot_init or "official", spec.prompt or "clean"
     episodes = []
     for part, v in sorted(select_variants(spec, suite).variants, key=lambda pv: _scene_order(suite, *pv)):
-        group, name, params = suite.variant_perturbation(part, v.index, robot_init, prompt)
+        group, name, level, params = suite.variant_perturbation(part, v.index, robot_init, prompt)
         base = suite.base_task(part, v.index)
         max_steps = spec.max_steps if spec.max_steps is not None else suite.max_steps(part)
         # The unperturbed episode `tlcbench run --suite <base suite> --episodes 1` runs: the variant's pair.
@@ -101,7 +101,7 @@ def expand_official(spec: RunSpec, suite: Any, policy: PolicyIdentity) -> list[E
                 task_name=v.name,
                 instruction=base.instruction,
                 init_state=0,
-                perturbation=PerturbationSpec(group=group, name=name, params=params),
+                perturbation=PerturbationSpec(group=group, name=name, level=level, params=params),
                 seed=spec.seed,
                 max_steps=max_steps,
                 policy=policy,

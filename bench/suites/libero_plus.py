@@ -5,7 +5,7 @@ init state) and the perturbations that re-create it, with LIBERO-plus's paramete
 
     suite = SUITES.get("libero_plus_goal")
     suite.tasks("libero_plus_goal")[17]                           # a TaskInfo named after the variant
-    suite.variant_perturbation("libero_plus_goal", 17, "official", "clean")   # its PerturbationSpec
+    suite.variant_perturbation("libero_plus_goal", 17, "official", "clean")   # (group, name, level, params)
 
 Protocol as LIBERO-plus: one episode per variant, init state 0, 10 settle steps; the step limits are tlcbench's.
 Variants of one base task share a worker's compiled scene (`scene_key`): camera, robot, noise and language variants
@@ -39,7 +39,7 @@ from tlcbench.perturbations.liberoplus import ROBOT_INIT_MODES
 from tlcbench.perturbations.liberoplus_noise import noise_kind, noise_params
 from tlcbench.policies.base import TaskInfo
 
-__all__ = ["PROMPTS", "LiberoPlusSuite", "sample_variants"]
+__all__ = ["PROMPTS", "LiberoPlusSuite", "sample_variants", "severity_bucket"]
 
 PROMPTS = ("clean", "leaky")
 BENCHMARK = "libero_plus"
@@ -54,6 +54,32 @@ def _problem_class(bddl_text: str) -> str:
 @cache
 def _base_problem(part: str, base_task: str) -> str:
     return _problem_class(read_bddl(f"bddl_files/{part}/{base_task}.bddl"))
+
+
+def _signed_degrees(angle: int) -> int:
+    return angle - 360 if angle > 180 else angle
+
+
+def severity_bucket(variant: Variant) -> int:
+    """A severity level 1..5 from a variant's own parameters, for severity curves (`--by level`); 0 for language.
+
+    LIBERO-plus's difficulty levels are not shipped and not a function of the parameters, so tlcbench buckets
+    the parameters themselves: camera by its largest change (each started 15 deg of azimuth, elevation, yaw or
+    pitch, or 20 points of distance, is one level), robot by the magnitude (0.1 rad a level), noise by severity
+    (two a level), a `_level` layout by its own level.
+    """
+    p = variant.params
+    if variant.category == "camera":
+        az, el, dist, yaw, pitch = p["view"]
+        angle = max(abs(_signed_degrees(a)) for a in (az, el, yaw, pitch))
+        return min(5, max(1, -(-angle // 15), -(-(dist - 100) // 20)))
+    if variant.category == "robot":
+        return -(-p["initstate"] // 100)
+    if variant.category == "noise":
+        return -(-((p["noise"] - 1) % 10 + 1) // 2)
+    if variant.kind == "level":
+        return int(p["level"])
+    return 0  # language; and `_add_` layouts (they need the assets zip)
 
 
 @dataclass(frozen=True)
@@ -104,8 +130,10 @@ class LiberoPlusSuite:
             kwargs["load_init_states"] = partial(load_pruned_init, variant.init_file)
         return LiberoTaskEnv(self.base_part(part), base.task_id, **kwargs)
 
-    def variant_perturbation(self, part: str, index: int, robot_init: str, prompt: str) -> tuple[str, str, dict]:
-        """(group, name, params per composed part) that re-create variant `index` of `part`."""
+    def variant_perturbation(
+        self, part: str, index: int, robot_init: str, prompt: str
+    ) -> tuple[str, str, int, dict[str, dict[str, Any]]]:
+        """(group, name, severity bucket, params per composed part) that re-create variant `index` of `part`."""
         if robot_init not in ROBOT_INIT_MODES:
             raise ValueError(f"--robot-init must be one of {', '.join(ROBOT_INIT_MODES)}, got '{robot_init}'")
         if prompt not in PROMPTS:
@@ -140,7 +168,7 @@ class LiberoPlusSuite:
             parts["liberoplus_language"] = {"instruction": variant_instruction(v), "source": "variant"}
         elif prompt == "leaky":
             parts["liberoplus_language"] = {"instruction": leaky_instruction(v), "source": "leaky"}
-        return v.category, "+".join(parts), parts
+        return v.category, "+".join(parts), severity_bucket(v), parts
 
     def official_fields(self, part: str, index: int, robot_init: str, prompt: str) -> dict[str, Any]:
         """What every record of the variant carries about it (stable: part of the episode's identity)."""
