@@ -23,7 +23,8 @@ from tlcbench.perturbations.base import InstructionEdit, check_level
 
 __all__ = ["Paraphrase"]
 
-# Phrase -> alternatives, longest phrases first so "pick up" wins over "up".
+# Phrase -> alternatives, longest phrases first so "pick up" wins over "up". An alternative replaces the phrase, so it
+# never contains it ("plate" -> "platter plate" would read as a word added beside it); verbs may keep it ("pull open").
 SYNONYMS: dict[str, tuple[str, ...]] = {
     "pick up": ("grab", "lift", "take", "pick"),
     "put": ("place", "set", "move", "drop"),
@@ -35,18 +36,18 @@ SYNONYMS: dict[str, tuple[str, ...]] = {
     "push": ("slide", "shove"),
     "stack": ("pile", "put"),
     "bowl": ("dish", "basin"),
-    "plate": ("serving plate", "platter plate"),
-    "mug": ("cup", "coffee mug"),
+    "plate": ("platter", "saucer"),
+    "mug": ("cup", "tumbler"),
     "basket": ("bin", "hamper"),
-    "drawer": ("compartment", "pull-out drawer"),
+    "drawer": ("compartment", "cubby"),
     "cabinet": ("cupboard", "dresser"),
     "stove": ("cooktop", "burner", "hob"),
     "book": ("volume", "hardcover"),
     "caddy": ("desk organizer", "holder"),
-    "tray": ("platter",),
+    "tray": ("salver",),
     "shelf": ("ledge", "rack"),
     "frying pan": ("skillet", "pan"),
-    "microwave": ("microwave oven",),
+    "microwave": ("countertop oven",),
     "bottle": ("flask",),
     "box": ("carton", "package"),
     "on top of": ("onto", "upon"),
