@@ -53,7 +53,7 @@ class _RunPlan:
     note: str | None = None  # said before the run starts (official variants: coverage, what was left out)
 
 
-def _parse_task_ids(text: str) -> tuple[int, ...]:
+def parse_task_ids(text: str) -> tuple[int, ...]:
     try:
         ids = tuple(int(part) for part in text.split(","))
     except ValueError:
@@ -61,7 +61,7 @@ def _parse_task_ids(text: str) -> tuple[int, ...]:
     return ids
 
 
-def _check_ranges(episodes: int, max_steps: int | None, workers: int, seed: int) -> None:
+def check_ranges(episodes: int, max_steps: int | None, workers: int, seed: int) -> None:
     from tlcbench.bench.episodes import MAX_EPISODES
 
     if not 1 <= episodes <= MAX_EPISODES:
@@ -97,8 +97,8 @@ def _plan_run(
     from tlcbench.bench.store import check_writable
     from tlcbench.policies.base import UnsupportedTaskError
 
-    _check_ranges(episodes, max_steps, workers, seed)
-    task_ids = _parse_task_ids(tasks) if tasks is not None else None
+    check_ranges(episodes, max_steps, workers, seed)
+    task_ids = parse_task_ids(tasks) if tasks is not None else None
     choices, level_set = _plan_perturbations(perturb, levels, variants, grid)
     try:
         SUITES.check(suite_name)
@@ -156,13 +156,14 @@ class _OfficialOptions:
     sample: int | None = None
     robot_init: str | None = None
     prompt: str | None = None
+    assets: Path | None = None  # also from $TLCBENCH_LIBEROPLUS_ASSETS, so ignored on other suites
 
 
 def _check_official(suite: Any, options: _OfficialOptions, perturb: str, grid: str | None) -> dict[str, Any]:
     """RunSpec fields of an official-variant suite; refuses its options on other suites."""
     from tlcbench.bench.registry import UnknownNameError
 
-    given = [f"--{k.replace('_', '-')}" for k, v in vars(options).items() if v is not None]
+    given = [f"--{k.replace('_', '-')}" for k, v in vars(options).items() if v is not None and k != "assets"]
     if not getattr(suite, "official", False):
         if given:
             _fail(f"{', '.join(given)} only apply to the official-variant suites (libero_plus_*)")
@@ -184,7 +185,18 @@ def _check_official(suite: Any, options: _OfficialOptions, perturb: str, grid: s
         categories = check_categories(options.category) if options.category is not None else None
     except (UnknownNameError, ValueError) as exc:
         _fail(str(exc))
-    return {"categories": categories, "sample": options.sample, "robot_init": robot_init, "prompt": prompt}
+    assets = None
+    if options.assets is not None:
+        if not options.assets.is_dir():
+            _fail(f"--liberoplus-assets {options.assets} is not a folder (an unzipped copy of LIBERO-plus's assets)")
+        assets = str(options.assets.resolve())
+    return {
+        "categories": categories,
+        "sample": options.sample,
+        "robot_init": robot_init,
+        "prompt": prompt,
+        "assets": assets,
+    }
 
 
 def _official_selection(spec: RunSpec, suite: Any) -> tuple[list[Any], str]:
@@ -487,6 +499,15 @@ def run(
             rich_help_panel="LIBERO-plus variants",
         ),
     ] = None,
+    liberoplus_assets: Annotated[
+        Path | None,
+        typer.Option(
+            envvar="TLCBENCH_LIBEROPLUS_ASSETS",
+            help="libero_plus_* suites: an unzipped copy of LIBERO-plus's assets; enables the light, background "
+            "and added-object variants.",
+            rich_help_panel="LIBERO-plus variants",
+        ),
+    ] = None,
 ) -> None:
     """Run a policy on a suite; re-running the same command resumes where it stopped.
 
@@ -509,7 +530,7 @@ def run(
     )
     if (problem := execution_problem(options)) is not None:
         _fail(problem)
-    official = _OfficialOptions(category, sample, robot_init, prompt)
+    official = _OfficialOptions(category, sample, robot_init, prompt, liberoplus_assets)
     plan = _plan_run(
         policy, checkpoint, suite, tasks, episodes, seed, max_steps, workers, out, perturb, levels, variants, grid,
         official,

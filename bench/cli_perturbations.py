@@ -19,7 +19,7 @@ def _fail(message: str) -> None:
     raise typer.Exit(2)
 
 
-def _resolve_task(suite_name: str, task: int) -> tuple[Any, str, Any]:
+def resolve_task(suite_name: str, task: int) -> tuple[Any, str, Any]:
     """(suite, part, task info) of `--suite/--task` (the suite's first part); exits with code 2 on bad input."""
     from tlcbench.bench.registry import SUITES, UnknownNameError
 
@@ -35,25 +35,16 @@ def _resolve_task(suite_name: str, task: int) -> tuple[Any, str, Any]:
 
 
 def _base_frame_env(suite_name: str, task: int, size: int) -> tuple[Any, Any]:
-    suite, part, task_info = _resolve_task(suite_name, task)
+    suite, part, task_info = resolve_task(suite_name, task)
     return suite.make_env(part, task, image_size=size), task_info
-
-
-def _perturbed_reset(
-    env: Any, names: tuple[str, ...], level: int, seed: Any, init_state: int
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The first observation (frames rendered) and info of `env` under the perturbations `names` at `level`."""
-    from tlcbench.bench.perturbing import draw_params, wrap
-
-    wrapped = wrap(env, names, draw_params(names, level, seed)) if names else env
-    return wrapped.reset(seed=int(seed.generate_state(1)[0]), options={"init_state": init_state, "render": True})
 
 
 def _gallery_cell(env: Any, names: tuple[str, ...], level: int, seed: Any, init_state: int) -> tuple[Any, str]:
     """Both cameras side by side (upright, as LeRobot shows them) and the instruction the policy is given."""
+    from tlcbench.bench.perturbing import perturbed_reset
     from tlcbench.bench.videos import upright_side_by_side
 
-    obs, info = _perturbed_reset(env, names, level, seed, init_state)
+    obs, info = perturbed_reset(env, names, level, seed, init_state)
     return upright_side_by_side(obs["pixels"]), info["instruction"]
 
 

@@ -191,15 +191,15 @@ def record(
     videos: Annotated[bool, typer.Option(help="Store MP4 videos instead of PNG frames.")] = False,
 ) -> None:
     """Record rollouts of a policy as a LeRobotDataset (both cameras, 8-dim state, actions, task)."""
-    from tlcbench.bench.cli import _check_ranges, _parse_task_ids
+    from tlcbench.bench.cli import check_ranges, parse_task_ids
     from tlcbench.bench.episodes import RunSpec
     from tlcbench.bench.registry import POLICIES, SUITES, PluginLoadError, UnknownNameError
     from tlcbench.policies.base import UnsupportedTaskError
 
-    _check_ranges(episodes, max_steps, 1, seed)
+    check_ranges(episodes, max_steps, 1, seed)
     if image_size < 16:
         _fail(f"--image-size must be at least 16, got {image_size}")
-    task_ids = _parse_task_ids(tasks) if tasks is not None else None
+    task_ids = parse_task_ids(tasks) if tasks is not None else None
     if out.exists():
         _fail(f"--out {out} already exists; a dataset is written to a new folder")
     try:

@@ -315,7 +315,7 @@ def maps(
     """
     import numpy as np
 
-    from tlcbench.bench.cli_perturbations import _resolve_task
+    from tlcbench.bench.cli_perturbations import resolve_task
     from tlcbench.bench.maps import conditions_of, policy_views, render_conditions
     from tlcbench.bench.perturbing import parse_levels, resolve_selection
     from tlcbench.bench.registry import PluginLoadError, UnknownNameError
@@ -327,7 +327,7 @@ def maps(
     except (UnknownNameError, PluginLoadError, ValueError) as exc:
         _fail(str(exc))
     names = _maps_policies(policy, checkpoint, label or [])
-    suite_entry, part, task_info = _resolve_task(suite, task)
+    suite_entry, part, task_info = resolve_task(suite, task)
     adapters = _load_tlc_dit(names, checkpoint)
     try:
         sizes = sorted({int(adapter.image_shape[-1]) for adapter in adapters})

@@ -122,6 +122,7 @@ class Worker:
                 image_size=spec.image_size,
                 privileged=bool(self.policy.needs_privileged_state),
                 max_steps=spec.max_steps,
+                **({"assets": spec.assets} if spec.assets is not None else {}),
             )
             self._env_for_key = key
         return self._env
@@ -166,7 +167,7 @@ class Executor(Protocol):
 # -- In this process --
 
 
-def _timeout_message(seconds: float) -> str:
+def timeout_message(seconds: float) -> str:
     return f"{TIMEOUT_PREFIX}the episode ran over --episode-timeout {seconds:g} s"
 
 
@@ -195,7 +196,7 @@ class InProcessExecutor:
                 if self._stopping:
                     return  # the episode in progress is abandoned: a resume runs it again
                 self.worker._drop_env()  # ended mid-episode: never reuse that env
-                record = error_record(spec, _timeout_message(self.episode_timeout or 0.0))
+                record = error_record(spec, timeout_message(self.episode_timeout or 0.0))
             finally:
                 self._deadline = float("inf")
             yield record
@@ -360,7 +361,7 @@ class ProcessPoolExecutor:
                     now = time.monotonic()
                     late = [f for f in in_flight if now - started[f] > self.episode_timeout]
                     if late:
-                        message = _timeout_message(self.episode_timeout)
+                        message = timeout_message(self.episode_timeout)
                         timed_out = [error_record(in_flight.pop(f), message) for f in late]
                         abandoned.extend(in_flight.values())
                         in_flight.clear()

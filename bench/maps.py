@@ -56,14 +56,14 @@ def render_conditions(
     The perturbation parameters and the reset seed of a condition depend only on `seed` and its column, so every
     image size (and so every checkpoint) sees the same perturbed scene.
     """
-    from tlcbench.bench.cli_perturbations import _perturbed_reset
+    from tlcbench.bench.perturbing import perturbed_reset
 
     env = suite.make_env(part, task_id, image_size=size)
     frames = []
     try:
         for column, condition in enumerate(conditions):
             cell_seed = np.random.SeedSequence([seed, column, condition.level])
-            obs, info = _perturbed_reset(env, condition.names, condition.level, cell_seed, init_state)
+            obs, info = perturbed_reset(env, condition.names, condition.level, cell_seed, init_state)
             frames.append((obs, info["instruction"]))
     finally:
         env.close()

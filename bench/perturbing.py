@@ -23,6 +23,7 @@ __all__ = [
     "PerturbationChoice",
     "group_members",
     "parse_levels",
+    "perturbed_reset",
     "resolve_selection",
     "wrap",
 ]
@@ -115,6 +116,15 @@ def wrap(env: Any, names: Sequence[str], params: Sequence[dict[str, Any]]) -> An
     for name, p in zip(names, params, strict=True):
         env = PERTURBATIONS.get(name)(env, p)
     return env
+
+
+def perturbed_reset(
+    env: Any, names: Sequence[str], level: int, seed: np.random.SeedSequence, init_state: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The first observation (frames rendered) and info of `env` under the perturbations `names` at `level`
+    (the gallery's and the feature maps' single frames)."""
+    wrapped = wrap(env, names, draw_params(names, level, seed)) if names else env
+    return wrapped.reset(seed=int(seed.generate_state(1)[0]), options={"init_state": init_state, "render": True})
 
 
 # -- Named grids --

@@ -20,7 +20,7 @@ from collections.abc import Iterable, Iterator
 from typing import Any
 
 from tlcbench.bench.episodes import EpisodeSpec
-from tlcbench.bench.executors import STOP_POLL_S, Worker, WorkerSetup, _timeout_message
+from tlcbench.bench.executors import STOP_POLL_S, Worker, WorkerSetup, timeout_message
 from tlcbench.bench.rollout import error_record
 
 __all__ = ["RayExecutor", "import_ray"]
@@ -150,7 +150,7 @@ class RayExecutor:
                             del in_flight[ref]
                             replace(index)  # kills the hung actor's process
                             idle.append(index)
-                            yield error_record(spec, _timeout_message(self.episode_timeout))
+                            yield error_record(spec, timeout_message(self.episode_timeout))
         finally:
             if finished:
                 with contextlib.suppress(Exception):

@@ -192,10 +192,12 @@ def tiny_settings(name: str, encoders: TinyEncoders) -> dict[str, Any]:
 
 def save_untrained(name: str, folder: Path, encoders: TinyEncoders, **overrides: Any) -> Path:
     """Registry entry `name` built at toy size with random weights, saved as a LeRobot `pretrained_model` folder."""
-    from tlcbench.bench.registry import POLICIES
+    from importlib.metadata import entry_points
 
+    # The entry point itself, not the harness's registry: policies import nothing of tlcbench.bench.
+    (entry,) = entry_points(group="tlcbench.policies", name=name)
     settings = tiny_settings(name, encoders) | overrides
-    return POLICIES.get(name).untrained(image_size=encoders.image_size, **settings).save_pretrained(folder)
+    return entry.load().untrained(image_size=encoders.image_size, **settings).save_pretrained(folder)
 
 
 def build_real_size_clip(folder: Path, image_size: int = 224) -> Path:
