@@ -87,6 +87,8 @@ class EpisodeSpec:
     image_size: int = 224
     # An official benchmark variant (LIBERO-plus): its name, category, base task and protocol options.
     official: Mapping[str, Any] | None = field(default=None, hash=False)
+    # Where a user's LIBERO-plus assets are (for variants that need them): a location, not an identity.
+    assets: str | None = field(default=None, compare=False)
 
     def _outcome_fields(self) -> dict[str, Any]:
         fields = {
@@ -161,6 +163,7 @@ class RunSpec:
     sample: int | None = None  # a stratified sample of this many variants
     robot_init: str | None = None  # official | held
     prompt: str | None = None  # clean | leaky
+    assets: str | None = None  # a user's unzipped LIBERO-plus assets folder (--liberoplus-assets)
 
     def __post_init__(self) -> None:
         if not 1 <= self.episodes <= MAX_EPISODES:
@@ -202,7 +205,13 @@ class RunSpec:
 
     def _official_options(self) -> dict[str, Any]:
         categories = None if self.categories is None else list(self.categories)
-        return {"categories": categories, "sample": self.sample, "robot_init": self.robot_init, "prompt": self.prompt}
+        return {
+            "categories": categories,
+            "sample": self.sample,
+            "robot_init": self.robot_init,
+            "prompt": self.prompt,
+            "assets": self.assets,
+        }
 
     def perturbation_cells(self) -> list[PerturbationSpec]:
         """What every (task, init state) meets: each choice at each level, `variants` times; or the grid's cells."""

@@ -108,6 +108,7 @@ def expand_official(spec: RunSpec, suite: Any, policy: PolicyIdentity) -> list[E
                 image_size=spec.image_size,
                 official=suite.official_fields(part, v.index, robot_init, prompt)
                 | {"max_steps": max_steps, "base_variant": unperturbed.variant},
+                assets=spec.assets,
             )
         )
     return episodes
