@@ -120,6 +120,13 @@ def table(
     mean: Annotated[bool, typer.Option("--mean", help="Add the unweighted mean of the columns.")] = False,
     suite: SuiteOption = None,
     group: GroupOption = None,
+    base: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="Runs of the base suites (e.g. libero_object --episodes 1): official variants paired with their "
+            "base task's episode, per category (outcomes changed, McNemar)."
+        ),
+    ] = None,
 ) -> None:
     """Print the success table of one or more run folders (also partial runs), in percent with n per cell.
 
@@ -133,6 +140,13 @@ def table(
     typer.echo(render_layout(_layout(records, by, vs, mean), fmt, ci=ci), nl=False)
     if (coverage := coverage_line(records)) is not None:
         typer.echo(coverage, err=fmt == "csv")  # a CSV stays a table
+    if base:
+        from tlcbench.reports.base_pairs import base_pairs, render_base_pairs
+
+        if coverage is None:
+            _fail("--base pairs official variants (libero_plus_* runs) with their base task; these runs have none")
+        _, base_records = _load(base, None, None)
+        typer.echo(render_base_pairs(base_pairs(records, base_records)), nl=False)
 
 
 def plot(
