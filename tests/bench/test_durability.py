@@ -56,3 +56,26 @@ def test_killed_twice_and_resumed_gives_the_records_of_an_uninterrupted_run(tmp_
         return {r["key"]: {k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in stored(out)}
 
     assert outcomes(killed) == outcomes(clean)
+
+
+def test_an_official_variant_run_killed_and_resumed_loses_nothing(tmp_path: Path) -> None:
+    official = ["run", "--policy", "random", "--suite", "libero_plus_spatial", "--category", "camera,noise",
+                "--sample", "6", "--max-steps", "20", "--workers", "2"]  # fmt: skip
+    killed, clean = tmp_path / "killed", tmp_path / "clean"
+    process = subprocess.Popen(
+        [TLCBENCH, *official, "--out", str(killed)], env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    deadline = time.monotonic() + 180
+    while len(stored(killed)) < 2:
+        assert process.poll() is None and time.monotonic() < deadline, "the run ended before the kill"
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert len(stored(killed)) < 6
+    for out in (killed, clean):
+        done = subprocess.run([TLCBENCH, *official, "--out", str(out)], env=ENV, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+    outcomes = [{r["key"]: {k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in stored(out)}
+                for out in (killed, clean)]  # fmt: skip
+    assert len(outcomes[0]) == len(stored(killed)) == 6
+    assert outcomes[0] == outcomes[1]

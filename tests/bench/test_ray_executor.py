@@ -127,3 +127,27 @@ def test_a_hung_actor_is_killed_at_the_timeout_and_replaced(ray_cluster: dict[st
     setup = WorkerSetup(suite=SUITE, policy="fault_hang")
     (record,) = RayExecutor(setup, workers=1, episode_timeout=30).run(episodes(1, "fault_hang"))
     assert record["status"] == "error" and record["error"].startswith("timeout: ")
+
+
+def test_official_variants_resume_on_ray_to_the_same_records(ray_cluster: dict[str, Any], tmp_path: Path) -> None:
+    """LIBERO-plus variants of every runnable category (two share a scene, a layout has its own)."""
+    env = {**os.environ, **RAY_ENV, "MUJOCO_GL": "egl"}
+    # libero_object: camera 703, 896; robot 249; noise 1429; language 1100; layout (level) 1932.
+    args = ["run", "--policy", "random", "--suite", "libero_plus_object", "--tasks", "703,896,249,1429,1100,1932",
+            "--max-steps", "5"]  # fmt: skip
+
+    def run(out: Path, *extra: str) -> list[dict[str, Any]]:
+        done = subprocess.run(
+            [TLCBENCH, *args, "--out", str(out), *extra], env=env, capture_output=True, text=True, timeout=600
+        )
+        assert done.returncode == 0, done.stderr
+        return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+
+    local = run(tmp_path / "local")
+    assert {r["official"]["category"] for r in local} == {"camera", "robot", "noise", "language", "layout"}
+    resumed = tmp_path / "resumed"
+    shutil.copytree(tmp_path / "local", resumed)
+    lines = (resumed / "episodes.jsonl").read_text().splitlines(keepends=True)
+    (resumed / "episodes.jsonl").write_text("".join(lines[:2]))  # as if the driver was killed after two
+    ray_args = ["--executor", "ray", "--address", ray_cluster["address"], "--workers", "2"]
+    assert by_key(run(resumed, *ray_args)) == by_key(local)
