@@ -271,8 +271,11 @@ class _RunProgress:
             TimeRemainingColumn,
         )
 
-        ok = [r for r in stored if r.get("status") == "ok"]
-        self.ok, self.successes = len(ok), sum(bool(r.get("success")) for r in ok)
+        from tlcbench.reports.record_format import Tally
+
+        self.tally = Tally()
+        for record in stored:
+            self.tally.add(record)
         self.bar = Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
@@ -286,12 +289,11 @@ class _RunProgress:
         self.task = self.bar.add_task(label, total=total, rate=self._rate())
 
     def _rate(self) -> str:
-        return f"{self.successes / self.ok:.0%} of {self.ok}" if self.ok else "-"
+        rate = self.tally.rate  # errors are no outcome: never in the rate
+        return f"{rate:.0%} of {self.tally.n}" if rate is not None else "-"
 
     def add(self, record: dict[str, Any]) -> None:
-        if record["status"] == "ok":  # errors are no outcome: never in the rate
-            self.ok += 1
-            self.successes += bool(record["success"])
+        self.tally.add(record)
         self.bar.update(self.task, advance=1, rate=self._rate())
 
 

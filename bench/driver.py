@@ -32,6 +32,7 @@ from tlcbench.bench.executors import Executor
 from tlcbench.bench.store import ResultStore
 from tlcbench.bench.videos import MEDIA_KEY
 from tlcbench.policies.base import PolicyIdentity
+from tlcbench.reports.record_format import STATUS_ERROR
 
 __all__ = [
     "INTERRUPTED_EXIT",
@@ -177,7 +178,7 @@ def drive(
                 store.append(record)
                 on_record(record)
                 outcome.records += 1
-                outcome.errors += record["status"] == "error"
+                outcome.errors += record["status"] == STATUS_ERROR
                 if max_errors is not None and outcome.errors > max_errors:
                     outcome.too_many_errors = True  # the episodes in flight are abandoned: a resume runs them
                     executor.request_stop()

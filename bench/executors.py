@@ -34,6 +34,7 @@ from tlcbench.bench.faults import POLICY_ERROR_PREFIX, TIMEOUT_PREFIX
 from tlcbench.bench.registry import POLICIES, SUITES
 from tlcbench.bench.rollout import EpisodeInterrupted, error_record, run_episode
 from tlcbench.policies.base import Policy
+from tlcbench.reports.record_format import STATUS_ERROR
 
 __all__ = ["Executor", "InProcessExecutor", "ProcessPoolExecutor", "Worker", "WorkerSetup", "build_policy"]
 
@@ -99,7 +100,7 @@ class Worker:
             return error_record(spec, exc)
         guard = _PolicyGuard(self.policy)
         record = run_episode(env, guard, spec, task, should_stop, film=self.videos)  # type: ignore[arg-type]
-        if record["status"] == "error":
+        if record["status"] == STATUS_ERROR:
             if guard.raised or record["error"] == "non-finite action":
                 record["error"] = POLICY_ERROR_PREFIX + record["error"]  # see bench.faults: never retried
             self._drop_env()  # an env that raised mid-episode may be left half-stepped: never reuse it

@@ -22,6 +22,7 @@ from collections.abc import Iterable, Iterator
 from typing import Any
 
 from tlcbench.bench.episodes import EpisodeSpec
+from tlcbench.reports.record_format import STATUS_ERROR
 
 __all__ = ["POLICY_ERROR_PREFIX", "TIMEOUT_PREFIX", "EpisodeQueue", "RetryingExecutor", "is_infrastructure_error"]
 
@@ -31,7 +32,7 @@ TIMEOUT_PREFIX = "timeout: "
 
 def is_infrastructure_error(record: dict[str, Any]) -> bool:
     """An error record whose cause was not the policy (see the module doc)."""
-    return record.get("status") == "error" and not str(record.get("error") or "").startswith(POLICY_ERROR_PREFIX)
+    return record.get("status") == STATUS_ERROR and not str(record.get("error") or "").startswith(POLICY_ERROR_PREFIX)
 
 
 class EpisodeQueue:

@@ -29,6 +29,7 @@ from tlcbench.bench.registry import SUITES
 from tlcbench.bench.rollout import run_episode
 from tlcbench.bench.suites.libero import CAMERA_KEYS, NOOP_ACTION, SETTLE_STEPS, LiberoTaskEnv, control_env, init_states
 from tlcbench.policies.base import PolicyIdentity, TaskInfo
+from tlcbench.reports.record_format import has_outcome
 
 __all__ = [
     "Comparison",
@@ -179,7 +180,7 @@ def harness_vs_bare_loop(setup: PerfSetup) -> Comparison:
 
     def harness() -> float:
         record = run_episode(env, policy, spec, task, eager=True)
-        if record["status"] != "ok":
+        if not has_outcome(record):
             raise RuntimeError(f"harness episode failed: {record['error']}")
         return record["wall_s"] - env.last_reset_s
 
@@ -211,7 +212,7 @@ def lazy_vs_eager(setup: PerfSetup, policy: Any, label: str) -> Comparison:
         def run() -> float:
             spec = specs[len(records[eager]) % len(specs)]  # both sides of a repeat run the same init state
             record = run_episode(env, policy, spec, task, eager=eager)
-            if record["status"] != "ok":
+            if not has_outcome(record):
                 raise RuntimeError(f"{label} episode failed: {record['error']}")
             records[eager].append(record)
             return record["wall_s"]
@@ -252,7 +253,7 @@ def tlcbench_vs_lerobot(setup: PerfSetup, name: str, checkpoint: Path) -> Compar
         start = time.perf_counter()
         records = [run_episode(env, policy, spec, task) for spec in specs]
         wall = time.perf_counter() - start
-        failed = [r["error"] for r in records if r["status"] != "ok"]
+        failed = [r["error"] for r in records if not has_outcome(r)]
         if failed:
             raise RuntimeError(f"tlcbench episode failed: {failed[0]}")
         steps["tlcbench"].append(sum(r["steps"] for r in records))
@@ -317,7 +318,7 @@ def _pool_rate(
     arrivals, peak = [], 0.0
     try:
         for record in pool.run(specs):
-            if record["status"] != "ok":
+            if not has_outcome(record):
                 raise RuntimeError(f"worker episode failed: {record['error']}")
             arrivals.append(time.perf_counter())
             # Sampled while the workers live: their peaks so far (the last sample holds the whole run's).

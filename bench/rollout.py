@@ -27,6 +27,7 @@ import numpy as np
 from tlcbench.bench.episodes import EpisodeSpec
 from tlcbench.bench.videos import MEDIA_KEY, EpisodeFilm
 from tlcbench.policies.base import Policy, TaskInfo
+from tlcbench.reports.record_format import STATUS_ERROR, STATUS_OK
 
 __all__ = ["EpisodeEnv", "EpisodeInterrupted", "error_record", "run_episode"]
 
@@ -66,7 +67,7 @@ def _base_record(spec: EpisodeSpec) -> dict[str, Any]:
         "variant": spec.variant,
         "success": False,
         "steps": 0,
-        "status": "ok",
+        "status": STATUS_OK,
         "error": None,
         "retries": 0,
         "wall_s": 0.0,
@@ -86,7 +87,7 @@ def _describe(exc: BaseException) -> str:
 def error_record(spec: EpisodeSpec, exc: BaseException | str) -> dict[str, Any]:
     """The record of an episode that could not run to an outcome (e.g. its worker died)."""
     record = _base_record(spec)
-    record["status"] = "error"
+    record["status"] = STATUS_ERROR
     record["error"] = exc if isinstance(exc, str) else _describe(exc)
     return record
 
@@ -193,13 +194,13 @@ def run_episode(
             if truncated:
                 break
     except NonFiniteActionError as exc:
-        record.update(status="error", error=str(exc))
+        record.update(status=STATUS_ERROR, error=str(exc))
     except Exception as exc:  # any harness failure is recorded, never counted as a policy failure
-        record.update(status="error", error=_describe(exc))
+        record.update(status=STATUS_ERROR, error=_describe(exc))
     if frames is not None:
         _attach_film(record, frames)
     record.update(
-        success=success and record["status"] == "ok",
+        success=success and record["status"] == STATUS_OK,
         steps=steps,
         wall_s=round(clock() - start, 4),
         sim_s=round(sim_s, 4),

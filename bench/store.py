@@ -27,6 +27,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO, Self
 
+from tlcbench.reports.record_format import EPISODES_FILE, MANIFEST_FILE, STATUSES
+
 try:  # POSIX only; without it we simply do not guard against a second concurrent driver
     import fcntl
 except ImportError:  # pragma: no cover - Windows
@@ -34,10 +36,8 @@ except ImportError:  # pragma: no cover - Windows
 
 __all__ = ["EPISODES_FILE", "MANIFEST_FILE", "ResultStore", "SpecMismatchError", "check_writable"]
 
-MANIFEST_FILE = "manifest.json"
-EPISODES_FILE = "episodes.jsonl"
 # Both statuses mean the episode ran to an end; retrying errors is the driver's decision, not the store's.
-FINISHED_STATUSES = frozenset({"ok", "error"})
+FINISHED_STATUSES = frozenset(STATUSES)
 
 
 class SpecMismatchError(Exception):
@@ -222,7 +222,7 @@ class ResultStore:
 
     def save_media(self, key: str, media: dict[str, bytes]) -> None:
         """Store an episode's video and first frame (`bench.videos`) where the reports look for them."""
-        from tlcbench.reports.records import frame_path, video_path
+        from tlcbench.reports.record_format import frame_path, video_path
 
         for path, data in (
             (video_path(self.out, key), media.get("video")),

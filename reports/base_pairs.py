@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from tlcbench.reports.layouts import GROUP_COLUMNS
+from tlcbench.reports.record_format import has_outcome
 from tlcbench.reports.stats import PairedChange, paired_change
 
 __all__ = ["BasePairRow", "base_pairs", "render_base_pairs"]
@@ -40,13 +41,13 @@ def base_pairs(official: Iterable[Mapping[str, Any]], base: Iterable[Mapping[str
     outcome = {
         (str(r["policy"]["name"]), str(r["variant"])): (bool(r["success"]), int(r["steps"]))
         for r in base
-        if r.get("status") == "ok"
+        if has_outcome(r)
     }
     cells: dict[tuple[str, str], list[tuple[tuple[bool, int], tuple[bool, int]]]] = {}
     unpaired: dict[tuple[str, str], int] = {}
     for record in official:
         info = record.get("official")
-        if not info or record.get("status") != "ok":
+        if not info or not has_outcome(record):
             continue
         policy, category = str(record["policy"]["name"]), str(info["category"])
         theirs = outcome.get((policy, str(info.get("base_variant"))))

@@ -25,14 +25,14 @@ from typing import Any
 from urllib.parse import quote
 
 from tlcbench.reports.layouts import GROUP_COLUMNS, UNPERTURBED, Layout, policy_identity, policy_labels
-from tlcbench.reports.records import RunRecords, frame_path, video_path
+from tlcbench.reports.record_format import MANIFEST_FILE, frame_path, has_outcome, video_path
+from tlcbench.reports.records import RunRecords
 from tlcbench.reports.render import render_layout
 
 __all__ = ["MAX_THUMBNAILS", "ReportInputs", "build_report", "write_report"]
 
 MAX_THUMBNAILS = 240  # one per perturbation (group, name, level); beyond that the page would grow by megabytes
 THUMBNAIL_WIDTH = 192  # pixels
-_MANIFEST = "manifest.json"
 _SECTION_TITLES = {
     "suite": "Success by suite (Table 2 layout)",
     "group": "Success by perturbation group (Table 3 layout)",
@@ -104,7 +104,7 @@ def _runs_section(runs: Sequence[RunRecords]) -> str:
         if run.corrupt:
             details.append(f"{len(run.corrupt)} corrupt lines skipped")
         try:
-            manifest = json.loads((run.folder / _MANIFEST).read_text())
+            manifest = json.loads((run.folder / MANIFEST_FILE).read_text())
         except (OSError, ValueError):
             manifest = {}
         if isinstance(manifest, dict):
@@ -198,7 +198,7 @@ def _link(target: Path, page_dir: Path) -> str:
 
 
 def _outcome(record: Mapping[str, Any]) -> str:
-    if record.get("status") != "ok":
+    if not has_outcome(record):
         return "error"
     return "success" if record.get("success") else "failure"
 
@@ -291,7 +291,7 @@ def build_report(inputs: ReportInputs, page_dir: Path) -> str:
     """The page as a string; ``page_dir`` is the folder it will be written to (video links are relative to it)."""
     folders = _run_of_key(inputs.runs)
     generated = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
-    n_errors = sum(record.get("status") != "ok" for record in inputs.records)
+    n_errors = sum(not has_outcome(record) for record in inputs.records)
     summary = f"{len(inputs.records)} episodes ({n_errors} without an outcome), generated {generated}"
     body = [
         f"<h1>{_e(inputs.title)}</h1><p>{_e(summary)}</p>",

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import PurePath
 from typing import Any, Literal
 
+from tlcbench.reports.record_format import Tally, has_outcome
 from tlcbench.reports.stats import PairedChange, paired_change, wilson_interval
 
 __all__ = [
@@ -201,22 +202,19 @@ def _ordered(present: Iterable[str], known: Sequence[str]) -> list[str]:
 
 
 @dataclass
-class _Bucket:
-    n: int = 0
-    successes: int = 0
-    errors: int = 0
+class _Bucket(Tally):
+    """A cell's tally, plus its outcome per episode variant (for paired comparisons)."""
+
     outcomes: dict[str, bool] = field(default_factory=dict)  # variant -> success, "ok" episodes only
 
     def add(self, record: Mapping[str, Any]) -> None:
-        if _field(record, "status") != "ok":
-            self.errors += 1
-            return
-        success = bool(_field(record, "success"))
-        self.n += 1
-        self.successes += success
+        _field(record, "status")  # a record without the documented status is malformed, not an error
+        if has_outcome(record):
+            _field(record, "success")
+        super().add(record)
         variant = record.get("variant")
-        if isinstance(variant, str):
-            self.outcomes.setdefault(variant, success)
+        if has_outcome(record) and isinstance(variant, str):
+            self.outcomes.setdefault(variant, bool(record["success"]))
 
     def cell(self) -> Cell:
         return Cell(self.n, self.successes, self.errors)

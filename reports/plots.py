@@ -23,6 +23,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from tlcbench.reports.layouts import UNPERTURBED, Cell, Layout, policy_identity, policy_labels
+from tlcbench.reports.record_format import Tally
 
 __all__ = ["figure_png", "save_figure", "severity_figure", "success_bars_figure", "unperturbed_baseline"]
 
@@ -35,17 +36,12 @@ def unperturbed_baseline(records: Iterable[Mapping[str, Any]]) -> dict[str, Cell
     records = list(records)
     # Labels come from all records, so a policy is named here as in the layouts built from the same records.
     labels = policy_labels(records)
-    tallies: dict[str, list[int]] = {}
+    tallies: dict[str, Tally] = {}
     for record in records:
         if (record.get("perturbation") or {}).get("group") != UNPERTURBED:
             continue
-        tally = tallies.setdefault(labels[policy_identity(record)], [0, 0, 0])  # n, successes, errors
-        if record.get("status") == "ok":
-            tally[0] += 1
-            tally[1] += bool(record.get("success"))
-        else:
-            tally[2] += 1
-    return {policy: Cell(*tally) for policy, tally in tallies.items()}
+        tallies.setdefault(labels[policy_identity(record)], Tally()).add(record)
+    return {policy: Cell(t.n, t.successes, t.errors) for policy, t in tallies.items()}
 
 
 def _percent_band(cells: list[Cell]) -> tuple[list[float], list[float], list[float]]:

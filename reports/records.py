@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tlcbench.reports.record_format import EPISODES_FILE, FRAMES_DIR, VIDEOS_DIR, frame_path, video_path
+
 __all__ = [
     "EPISODES_FILE",
     "FRAMES_DIR",
@@ -39,9 +41,7 @@ __all__ = [
     "video_path",
 ]
 
-EPISODES_FILE = "episodes.jsonl"
-FRAMES_DIR = "frames"
-VIDEOS_DIR = "videos"
+# The format's names are owned by record_format; re-exported here for the readers that load records.
 
 
 @dataclass(frozen=True)
@@ -60,16 +60,6 @@ class RunRecords:
     folder: Path  # the run folder (the parent of the episodes file when a file was given)
     records: list[dict[str, Any]]  # in file order
     corrupt: list[CorruptLine]  # lines that could not be parsed, skipped
-
-
-def frame_path(run: Path, key: str) -> Path:
-    """Where a run folder keeps the first frame of an episode (it may not exist)."""
-    return Path(run) / FRAMES_DIR / f"{key}.png"
-
-
-def video_path(run: Path, key: str) -> Path:
-    """Where a run folder keeps the video of an episode (it may not exist)."""
-    return Path(run) / VIDEOS_DIR / f"{key}.mp4"
 
 
 def episodes_file(run: Path) -> Path:

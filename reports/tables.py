@@ -19,6 +19,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
+from tlcbench.reports.record_format import Tally
 from tlcbench.reports.render import latex_escape
 
 if TYPE_CHECKING:  # rich is only needed by the CLI's console output
@@ -48,19 +49,8 @@ Row = SuccessRow  # the short name other modules use
 
 
 @dataclass
-class _Tally:
-    n: int = 0
-    successes: int = 0
-    errors: int = 0
-    task_name: str | None = None
-
-    def add(self, record: Mapping[str, Any]) -> None:
-        # Anything but "ok" has no outcome to count (the format knows "ok" and "error").
-        if record.get("status") == "ok":
-            self.n += 1
-            self.successes += bool(record.get("success"))
-        else:
-            self.errors += 1
+class _Tally(Tally):
+    task_name: str | None = None  # the name a per-task row shows
 
 
 def _row(policy: str, suite: str, task_id: int | None, tally: _Tally) -> SuccessRow:
@@ -72,7 +62,7 @@ def _row(policy: str, suite: str, task_id: int | None, tally: _Tally) -> Success
         n=tally.n,
         successes=tally.successes,
         errors=tally.errors,
-        success_rate=tally.successes / tally.n if tally.n else None,
+        success_rate=tally.rate,
     )
 
 

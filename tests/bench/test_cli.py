@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 from cli_helpers import ENV, TLCBENCH, run_tlcbench
 
+from tlcbench.reports.record_format import RECORD_FIELDS
+
 pytestmark = pytest.mark.slow
 
 ZERO_RUN = [
@@ -28,27 +30,6 @@ ZERO_RUN = [
 ]
 RANDOM_RUN = ["run", "--policy", "random", "--suite", "libero_object", "--tasks", "0", "--episodes", "4"]
 RANDOM_RUN += ["--max-steps", "20"]
-DESIGN_FIELDS = {
-    "key",
-    "run_id",
-    "suite",
-    "task_id",
-    "task_name",
-    "instruction",
-    "policy_instruction",
-    "init_state",
-    "perturbation",
-    "policy",
-    "seed",
-    "success",
-    "steps",
-    "status",
-    "error",
-    "retries",
-    "wall_s",
-    "sim_s",
-    "policy_s",
-}
 
 
 def tlcbench(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
@@ -166,7 +147,7 @@ def test_a_run_writes_the_manifest_then_one_record_per_episode(zero_run) -> None
     stored = records(out)
     assert [r["init_state"] for r in stored] == [0, 1]
     for record in stored:
-        assert set(record) >= DESIGN_FIELDS
+        assert set(record) >= set(RECORD_FIELDS)
         assert (record["status"], record["success"], record["steps"]) == ("ok", False, 5)
         assert record["run_id"] == manifest["run_id"]
     assert len({r["key"] for r in stored}) == 2

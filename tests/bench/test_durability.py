@@ -12,10 +12,11 @@ from pathlib import Path
 import pytest
 from cli_helpers import ENV, TLCBENCH
 
+from tlcbench.reports.record_format import TIMING_FIELDS
+
 pytestmark = pytest.mark.slow
 
 RUN = ["run", "--policy", "random", "--suite", "libero_object", "--tasks", "0", "--episodes", "5", "--max-steps", "20"]
-TIMING_FIELDS = {"run_id", "wall_s", "sim_s", "policy_s"}
 
 
 def stored(out: Path) -> list[dict]:

@@ -14,11 +14,11 @@ from tlcbench.bench.episodes import EpisodeSpec, RunSpec
 from tlcbench.bench.executors import InProcessExecutor, ProcessPoolExecutor, Worker, WorkerSetup
 from tlcbench.bench.registry import SUITES
 from tlcbench.policies.baselines import RandomPolicy
+from tlcbench.reports.record_format import TIMING_FIELDS
 
 pytestmark = pytest.mark.slow
 
 SUITE = "libero_object"
-TIMING_FIELDS = ("run_id", "wall_s", "sim_s", "policy_s")
 
 
 class TrajectoryRandomPolicy(RandomPolicy):

@@ -23,11 +23,11 @@ from tlcbench.bench.ray_executor import RayExecutor
 from tlcbench.bench.registry import SUITES
 from tlcbench.policies.base import PolicyIdentity
 from tlcbench.policies.baselines import RandomPolicy
+from tlcbench.reports.record_format import TIMING_FIELDS
 
 pytestmark = pytest.mark.slow
 
 SUITE = "libero_object"
-TIMING_FIELDS = ("run_id", "wall_s", "sim_s", "policy_s")
 PLUGINS = Path(__file__).parents[1] / "plugins"
 # Before Ray starts: every listener on loopback, no usage report (shared/ENVIRONMENT.md, "Ray").
 RAY_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}

@@ -12,31 +12,9 @@ from tlcbench.bench.episodes import RunSpec
 from tlcbench.bench.registry import SUITES
 from tlcbench.bench.rollout import run_episode
 from tlcbench.policies.baselines import ZeroPolicy
+from tlcbench.reports.record_format import RECORD_FIELDS
 
 pytestmark = pytest.mark.slow
-
-# The record fields DESIGN.md documents (the reports rely on them by name).
-DESIGN_FIELDS = {
-    "key",
-    "run_id",
-    "suite",
-    "task_id",
-    "task_name",
-    "instruction",
-    "policy_instruction",
-    "init_state",
-    "perturbation",
-    "policy",
-    "seed",
-    "success",
-    "steps",
-    "status",
-    "error",
-    "retries",
-    "wall_s",
-    "sim_s",
-    "policy_s",
-}
 
 
 class NaNPolicy(ZeroPolicy):
@@ -81,7 +59,7 @@ def spec(suite):
 def test_a_zero_policy_runs_to_the_step_limit_and_fills_every_field(env, suite, spec) -> None:
     task = suite.tasks("libero_object")[0]
     record = run_episode(env, ZeroPolicy(), spec, task)
-    assert set(record) >= DESIGN_FIELDS
+    assert set(record) >= set(RECORD_FIELDS)
     assert json.loads(json.dumps(record)) == record
     assert record["status"] == "ok" and record["error"] is None
     assert (record["success"], record["steps"]) == (False, 6)
