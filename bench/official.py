@@ -18,6 +18,7 @@ from typing import Any
 from tlcbench.bench.episodes import NO_PERTURBATION, EpisodeSpec, PerturbationSpec, RunSpec
 from tlcbench.bench.registry import UnknownNameError
 from tlcbench.bench.suites.libero_plus import ASSETS_REASON, LiberoPlusSuite, sample_variants
+from tlcbench.bench.suites.libero_plus_scenes import check_assets
 from tlcbench.bench.suites.libero_plus_variants import CATEGORIES, Variant
 from tlcbench.policies.base import PolicyIdentity
 
@@ -63,13 +64,15 @@ def select_variants(spec: RunSpec, suite: LiberoPlusSuite) -> Selection:
         if spec.categories is not None:
             variants = tuple(v for v in variants if v.category in spec.categories)
         for v in variants:
-            if v.needs_assets:
+            if v.needs_assets and spec.assets is None:
                 selection.left_out[ASSETS_REASON] = selection.left_out.get(ASSETS_REASON, 0) + 1
             else:
                 chosen.append(v)
                 parts[(v.part, v.index)] = part
     if spec.sample is not None:
         chosen = sample_variants(chosen, spec.sample, spec.seed)
+    if spec.assets is not None:  # every file the selection needs, before anything runs (MissingAssetsError)
+        check_assets(chosen, spec.assets)
     selection.variants = [(parts[(v.part, v.index)], v) for v in chosen]
     return selection
 

@@ -13,7 +13,9 @@ by `--perturb` (`selectable = False`): their parameters come from the variant, n
   after reset and every step, seeded per episode and step (LIBERO-plus's own is unseeded);
 - `FixedInstruction`: the instruction given to the policy (a language variant's rewrite, or LIBERO-plus's
   file-name instruction with `--prompt leaky`);
-- `LayoutVariant`: the variant's own BDDL and init state build the scene; it records where the objects start.
+- `LayoutVariant`: the variant's own BDDL and init state build the scene; it records where the objects start;
+- `SceneFiles`: a light, background or `_add_` variant's scene is compiled from LIBERO-plus's own files (scene XML,
+  floor and wall textures, new objects: `bench/suites/libero_plus_scenes.py`); it records which, and changes nothing.
 
 >>> params = {"camera": "agentview", "view": [11, 15, 100, 0, 0], "pos": [0.4186, 0.0814, 1.7532],
 ...           "quat": [0.6048, 0.197, 0.239, 0.7337]}
@@ -32,7 +34,15 @@ from tlcbench.perturbations.base import InstructionEdit, ObservationEdit, SceneE
 from tlcbench.perturbations.liberoplus_noise import corrupt
 from tlcbench.perturbations.scene import Scene
 
-__all__ = ["ROBOT_INIT_MODES", "AgentviewPose", "FixedInstruction", "LayoutVariant", "LiberoPlusNoise", "RobotInitPose"]
+__all__ = [
+    "ROBOT_INIT_MODES",
+    "AgentviewPose",
+    "FixedInstruction",
+    "LayoutVariant",
+    "LiberoPlusNoise",
+    "RobotInitPose",
+    "SceneFiles",
+]
 
 ROBOT_INIT_MODES = ("official", "held")
 
@@ -167,3 +177,20 @@ class LayoutVariant(SceneEdit):
             jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)
             starts[obj] = [round(float(v), 5) for v in d.qpos[m.jnt_qposadr[jid] : m.jnt_qposadr[jid] + 3]]
         return {"object_positions": starts}
+
+
+class SceneFiles(SceneEdit):
+    """A variant's scene was compiled from these files (scene XML, floor and wall styles and their textures, new
+    objects); the suite builds it, this only records them. It edits and measures nothing."""
+
+    group: ClassVar[str] = "scene"
+    name: ClassVar[str] = "liberoplus_scene"
+    description: ClassVar[str] = "LIBERO-plus's scene of an official variant (its scene XML, textures, new objects)"
+    selectable: ClassVar[bool] = False
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
+        return _fixed(cls)
+
+    def apply(self, scene: Scene) -> dict[str, Any]:
+        return {}

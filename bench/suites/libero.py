@@ -13,7 +13,7 @@ written back and edited textures restored first, so an episode starts exactly as
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -110,6 +110,7 @@ class LiberoTaskEnv(gym.Env):
         reuse_scene: bool = True,
         bddl_file: str | None = None,
         load_init_states: Callable[[], np.ndarray] | None = None,
+        scene_options: Callable[[], Mapping[str, Any]] | None = None,
     ) -> None:
         unknown = [c for c in cameras if c not in CAMERA_KEYS]
         if unknown:
@@ -126,6 +127,9 @@ class LiberoTaskEnv(gym.Env):
         # Another scene of the task (a LIBERO-plus layout variant): its own BDDL file and init states.
         self.bddl_file = bddl_file
         self._load_init_states_from = load_init_states
+        # Another scene XML and floor/wall styles (a LIBERO-plus light or background variant): called in the process
+        # that builds the env, it returns `control_env`'s scene_xml and scene_properties.
+        self._scene_options = scene_options
         self._env: Any = None  # built lazily, inside the worker process that uses it
         self._init_states: np.ndarray | None = None
         self._render_next = False
@@ -313,7 +317,10 @@ class LiberoTaskEnv(gym.Env):
     def _ensure_env(self) -> None:
         if self._env is not None:
             return
-        self._env = control_env(self.suite, self.task_id, self.cameras, self.image_size, bddl_file=self.bddl_file)
+        scene = dict(self._scene_options()) if self._scene_options is not None else {}
+        self._env = control_env(
+            self.suite, self.task_id, self.cameras, self.image_size, bddl_file=self.bddl_file, **scene
+        )
         loader = self._load_init_states_from or (lambda: init_states(self.suite, self.task_id))
         self._init_states = loader()
 

@@ -1,7 +1,9 @@
 """The `libero_plus_*` suites: LIBERO-plus's official variants, one task each, in the official order.
 
-A variant resolves to its base LIBERO task, the scene to build (the base scene, or a layout variant's own BDDL and
-init state) and the perturbations that re-create it, with LIBERO-plus's parameters fixed by its name::
+A variant resolves to its base LIBERO task, the scene to build (the base scene; a layout variant's own BDDL and
+init state; a light or background variant's own scene XML and floor and wall styles; an `_add_` variant's new
+objects: `libero_plus_scenes`) and the perturbations that re-create it, with LIBERO-plus's parameters fixed by its
+name::
 
     suite = SUITES.get("libero_plus_goal")
     suite.tasks("libero_plus_goal")[17]                           # a TaskInfo named after the variant
@@ -9,7 +11,10 @@ init state) and the perturbations that re-create it, with LIBERO-plus's paramete
 
 Protocol as LIBERO-plus: one episode per variant, init state 0, 10 settle steps; the step limits are tlcbench's.
 Variants of one base task share a worker's compiled scene (`scene_key`): camera, robot, noise and language variants
-change only model parameters, images or text, so soft resets apply; a layout variant has a scene of its own.
+change only model parameters, images or text, so soft resets apply; a layout, light or background variant has a
+scene of its own. Light, background and `_add_` variants need a user's copy of LIBERO-plus's assets
+(`make_env(..., assets=folder)`, `--liberoplus-assets`), but for 62 background variants base LIBERO's files build;
+`check_assets` finds a missing file before any episode runs.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import numpy as np
 
 from tlcbench.bench.suites.libero import CAMERA_KEYS, MAX_STEPS, LiberoTaskEnv
 from tlcbench.bench.suites.libero_plus_poses import agentview_pose, robot_init_qpos
+from tlcbench.bench.suites.libero_plus_scenes import check_assets, runnable, scene_options, variant_scene
 from tlcbench.bench.suites.libero_plus_variants import (
     DEFAULT_VIEW,
     Variant,
@@ -39,11 +45,11 @@ from tlcbench.perturbations.liberoplus import ROBOT_INIT_MODES
 from tlcbench.perturbations.liberoplus_noise import noise_kind, noise_params
 from tlcbench.policies.base import TaskInfo
 
-__all__ = ["PROMPTS", "LiberoPlusSuite", "sample_variants", "severity_bucket"]
+__all__ = ["PROMPTS", "LiberoPlusSuite", "check_assets", "runnable", "sample_variants", "severity_bucket"]
 
 PROMPTS = ("clean", "leaky")
 BENCHMARK = "libero_plus"
-ASSETS_REASON = "they need LIBERO-plus's assets zip (light scenes, texture scenes, new objects)"
+ASSETS_REASON = "they need LIBERO-plus's assets zip (light scenes, texture scenes, new objects): --liberoplus-assets DIR"
 
 
 def _problem_class(bddl_text: str) -> str:
@@ -79,7 +85,7 @@ def severity_bucket(variant: Variant) -> int:
         return -(-((p["noise"] - 1) % 10 + 1) // 2)
     if variant.kind == "level":
         return int(p["level"])
-    return 0  # language; and `_add_` layouts (they need the assets zip)
+    return 0  # language, light, background and `_add_` layouts: no size to bucket
 
 
 @dataclass(frozen=True)
@@ -116,19 +122,28 @@ class LiberoPlusSuite:
     def scene_key(self, part: str, index: int) -> tuple[Any, ...]:
         """Variants with equal keys share one compiled scene."""
         variant = self.variant(part, index)
-        if variant.category == "layout":
+        if variant.category == "layout" or variant_scene(variant) is not None:
             return (part, "variant", index)
         return (part, "base", self.base_task(part, index).task_id)
 
-    def make_env(self, part: str, index: int, **kwargs: Any) -> LiberoTaskEnv:
+    def make_env(self, part: str, index: int, *, assets: str | None = None, **kwargs: Any) -> LiberoTaskEnv:
+        """The env of variant `index`; `assets` is a user's unzipped LIBERO-plus assets folder, which light,
+        background and `_add_` variants need (ValueError naming `--liberoplus-assets`, or the missing file)."""
         variant = self.variant(part, index)
-        if variant.needs_assets:
-            raise ValueError(f"variant {index} of {part} ({variant.name}): {ASSETS_REASON}")
+        check_assets([variant], assets)  # nothing for variants that need no assets
         base = self.base_task(part, index)
         if variant.category == "layout":
             kwargs["bddl_file"] = str(package_root() / variant.scene_bddl)
             kwargs["load_init_states"] = partial(load_pruned_init, variant.init_file)
+        if variant_scene(variant) is not None:
+            # Styles and new objects are registered in the process that builds the env.
+            folder = str(assets) if variant.needs_assets and assets is not None else None
+            kwargs["scene_options"] = partial(scene_options, self.base_part(part), index, folder)
         return LiberoTaskEnv(self.base_part(part), base.task_id, **kwargs)
+
+    def runnable(self, part: str, index: int, assets: str | None = None) -> bool:
+        """Whether variant `index` can be built here (with the assets folder, if given)."""
+        return runnable(self.variant(part, index), assets)
 
     def variant_perturbation(
         self, part: str, index: int, robot_init: str, prompt: str
@@ -140,16 +155,15 @@ class LiberoPlusSuite:
             raise ValueError(f"--prompt must be one of {', '.join(PROMPTS)}, got '{prompt}'")
         v = self.variant(part, index)
         parts: dict[str, dict[str, Any]] = {}
-        if "view" in v.params or v.category == "layout":
-            # Every LIBERO-plus scene gets its agentview from the formula (layouts: the default view, rounded).
-            view = list(v.params.get("view", DEFAULT_VIEW))
-            pose = agentview_pose(_base_problem(self.base_part(part), v.base_task), view)
-            parts["liberoplus_camera"] = {
-                "camera": "agentview",
-                "view": view,
-                "pos": list(pose.pos),
-                "quat": list(pose.normalised_quat()),
-            }
+        # Every LIBERO-plus scene gets its agentview from the formula (names without a view: the default, rounded).
+        view = list(v.params.get("view", DEFAULT_VIEW))
+        pose = agentview_pose(_base_problem(self.base_part(part), v.base_task), view)
+        parts["liberoplus_camera"] = {
+            "camera": "agentview",
+            "view": view,
+            "pos": list(pose.pos),
+            "quat": list(pose.normalised_quat()),
+        }
         if v.category == "robot":
             k = v.params["initstate"]
             parts["liberoplus_robot"] = {"initstate": k, "joints": robot_init_qpos(k), "mode": robot_init}
@@ -164,6 +178,9 @@ class LiberoPlusSuite:
             }
         if v.category == "layout":
             parts["liberoplus_layout"] = {**v.params, "bddl": v.scene_bddl, "init_file": v.init_file}
+        scene = variant_scene(v)
+        if scene is not None:
+            parts["liberoplus_scene"] = scene.record()
         if v.category == "language":
             parts["liberoplus_language"] = {"instruction": variant_instruction(v), "source": "variant"}
         elif prompt == "leaky":

@@ -109,12 +109,22 @@ class Variant:
 
     @property
     def needs_assets(self) -> bool:
-        """Whether it needs LIBERO-plus's assets zip (light scenes, texture scenes, new objects)."""
-        return self.kind in ("light", "table", "tb", "add")
+        """Whether it needs LIBERO-plus's assets zip (light scenes, texture scenes, new objects).
+
+        Light, background and `_add_` variants do, except 62 libero_object background variants whose scene XML
+        and textures all ship with base LIBERO (`libero_plus_scenes`)."""
+        if self.kind not in ("light", "table", "tb", "add"):
+            return False
+        from tlcbench.bench.suites.libero_plus_scenes import variant_scene
+
+        scene = variant_scene(self)
+        return scene is None or scene.needs_assets
 
     @property
     def scene_bddl(self) -> str:
-        """The wheel's BDDL file (relative to its package root) the scene is built from."""
+        """The wheel's BDDL file of the variant's scene (relative to its package root). A light or background
+        variant's BDDL is its base task's except for the problem class, which names its scene XML and styles: its
+        env is built from the base task's BDDL plus those (`libero_plus_scenes`)."""
         folder = f"bddl_files/{self.part}"
         if self.kind in ("level", "add", "light", "table", "tb"):
             return f"{folder}/{self.name}.bddl"

@@ -13,6 +13,7 @@ import logging
 import os
 import sys
 import warnings
+from collections.abc import Mapping
 from functools import cache
 from typing import Any
 
@@ -71,17 +72,30 @@ def bddl_path(task: Any, root: str) -> str:
 
 
 def control_env(
-    suite: str, task_id: int, cameras: tuple[str, ...], image_size: int, bddl_file: str | None = None
+    suite: str,
+    task_id: int,
+    cameras: tuple[str, ...],
+    image_size: int,
+    bddl_file: str | None = None,
+    scene_xml: str | None = None,
+    scene_properties: Mapping[str, str] | None = None,
 ) -> Any:
     """LIBERO's own env of a task (`ControlEnv`), rendering `cameras` on every step (none: no renderer at all).
 
-    `bddl_file` builds another scene of the task instead (a LIBERO-plus layout variant's own BDDL)."""
+    `bddl_file` builds another scene of the task instead (a LIBERO-plus layout variant's own BDDL). `scene_xml`
+    (relative to LIBERO's assets, or absolute) and `scene_properties` (floor and wall styles) replace the ones the
+    task's problem class picks, as LIBERO-plus's own problem classes do for its light and background variants."""
     quiet_imports()
     from libero.libero import get_libero_path
     from libero.libero.envs.env_wrapper import ControlEnv
 
     if bddl_file is None:
         bddl_file = bddl_path(_libero_benchmark(suite).get_task(task_id), get_libero_path("bddl_files"))
+    scene: dict[str, Any] = {}
+    if scene_xml is not None:
+        scene["scene_xml"] = scene_xml
+    if scene_properties is not None:
+        scene["scene_properties"] = dict(scene_properties)
     return ControlEnv(
         bddl_file_name=bddl_file,
         use_camera_obs=bool(cameras),
@@ -89,6 +103,7 @@ def control_env(
         camera_names=list(cameras) or ["agentview"],
         camera_heights=image_size,
         camera_widths=image_size,
+        **scene,
     )
 
 

@@ -155,7 +155,7 @@ def test_selection_by_index_category_and_sample() -> None:
     other_seed = select_variants(RunSpec(**{**spec.__dict__, "seed": 4}), suite)
     assert [v.name for _, v in other_seed.variants] != [v.name for _, v in chosen.variants]
     everything = select_variants(RunSpec(policy="zero", checkpoint=None, suite="libero_plus", episodes=1), suite)
-    assert everything.coverage() == "6,983 of 10,030 variants"
+    assert everything.coverage() == "7,045 of 10,030 variants"
 
 
 def test_scripted_expert_outcome_unchanged_by_camera_noise_language(tmp_path: Path) -> None:

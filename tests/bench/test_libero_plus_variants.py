@@ -48,8 +48,9 @@ def test_categories_from_names_reproduce_the_published_group_sizes() -> None:
         assert tuple(counts[c] for c in CATEGORIES) == PUBLISHED[part]
         assert [v.index for v in variants] == list(range(len(variants)))
         runnable += sum(not v.needs_assets for v in variants)
-    # Without the assets zip: camera, robot, noise, language (6,287) and the _level layouts (696).
-    assert runnable == 6287 + 696
+    # Without the assets zip: camera, robot, noise, language (6,287), the _level layouts (696) and 62 background
+    # variants whose scene and textures all ship with base LIBERO (test_libero_plus_scenes.py).
+    assert runnable == 6287 + 696 + 62
 
 
 def test_camera_poses_equal_the_wheel_formula_for_every_reference_name() -> None:
