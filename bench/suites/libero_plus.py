@@ -49,7 +49,7 @@ __all__ = ["PROMPTS", "LiberoPlusSuite", "check_assets", "runnable", "sample_var
 
 PROMPTS = ("clean", "leaky")
 BENCHMARK = "libero_plus"
-ASSETS_REASON = "they need LIBERO-plus's assets zip (light scenes, texture scenes, new objects): --liberoplus-assets DIR"
+ASSETS_REASON = "they need LIBERO-plus's assets zip (light, texture scenes, new objects): --liberoplus-assets DIR"
 
 
 def _problem_class(bddl_text: str) -> str:
