@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
+from tlcbench.reports.coverage import coverage_line
 from tlcbench.reports.layouts import GROUP_COLUMNS, UNPERTURBED, Layout, policy_identity, policy_labels
 from tlcbench.reports.record_format import MANIFEST_FILE, frame_path, has_outcome, video_path
 from tlcbench.reports.records import RunRecords
@@ -293,8 +294,10 @@ def build_report(inputs: ReportInputs, page_dir: Path) -> str:
     generated = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     n_errors = sum(not has_outcome(record) for record in inputs.records)
     summary = f"{len(inputs.records)} episodes ({n_errors} without an outcome), generated {generated}"
+    coverage = coverage_line(inputs.records)  # official variants: over which of them the totals pool
     body = [
-        f"<h1>{_e(inputs.title)}</h1><p>{_e(summary)}</p>",
+        f"<h1>{_e(inputs.title)}</h1><p>{_e(summary)}</p>"
+        + (f'<p class="note">{_e(coverage)}</p>' if coverage else ""),
         _runs_section(inputs.runs),
         _tables_section(inputs.layouts),
         _figures_section(inputs.figures),
