@@ -145,7 +145,8 @@ def _floor(m: Any) -> list[int]:
 class TableTexture(SurfaceTexture):
     """Repaint the table top (in floor scenes without a table: the floor, the surface the objects stand on).
 
-    >>> env = TableTexture(LiberoTaskEnv("libero_spatial", 0), TableTexture.draw(rng, level=3))  # doctest: +SKIP
+    >>> from tlcbench.bench.suites.libero import LiberoTaskEnv
+    >>> env = TableTexture(LiberoTaskEnv("libero_spatial", 0), TableTexture.draw(np.random.default_rng(0), level=3))
     """
 
     name: ClassVar[str] = "table_texture"
@@ -172,7 +173,8 @@ class TableTexture(SurfaceTexture):
 class FloorTexture(SurfaceTexture):
     """Repaint the floor (geom `floor`).
 
-    >>> env = FloorTexture(LiberoTaskEnv("libero_object", 0), FloorTexture.draw(rng, level=3))  # doctest: +SKIP
+    >>> from tlcbench.bench.suites.libero import LiberoTaskEnv
+    >>> env = FloorTexture(LiberoTaskEnv("libero_object", 0), FloorTexture.draw(np.random.default_rng(0), level=3))
     """
 
     name: ClassVar[str] = "floor_texture"
@@ -186,7 +188,8 @@ class FloorTexture(SurfaceTexture):
 class WallTexture(SurfaceTexture):
     """Repaint the room's walls (geoms `wall_*_visual`; wall pictures and backdrops stay).
 
-    >>> env = WallTexture(LiberoTaskEnv("libero_10", 0), WallTexture.draw(rng, level=3))  # doctest: +SKIP
+    >>> from tlcbench.bench.suites.libero import LiberoTaskEnv
+    >>> env = WallTexture(LiberoTaskEnv("libero_10", 0), WallTexture.draw(np.random.default_rng(0), level=3))
     """
 
     name: ClassVar[str] = "wall_texture"

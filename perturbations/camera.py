@@ -5,8 +5,11 @@ Azimuth about the vertical through the pivot (up to 75 deg), elevation about the
 (up to 10 deg). The pivot is where the camera's optical axis meets the height of the scene's objects, so the move
 stays centred on the workspace in table and floor scenes alike. The wrist camera does not move (as in LIBERO-plus).
 
->>> params = CameraPose.draw(np.random.default_rng(0), level=3)   # doctest: +SKIP
->>> env = CameraPose(LiberoTaskEnv("libero_spatial", 0), params)   # doctest: +SKIP
+>>> from tlcbench.bench.suites.libero import LiberoTaskEnv  # a suite env; built lazily, at its first reset
+>>> params = CameraPose.draw(np.random.default_rng(0), level=3)
+>>> sorted(params)
+['azimuth_deg', 'camera', 'distance_scale', 'elevation_deg', 'pitch_deg', 'yaw_deg']
+>>> env = CameraPose(LiberoTaskEnv("libero_spatial", 0), params)  # applies itself at every reset
 """
 
 from __future__ import annotations

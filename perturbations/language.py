@@ -9,7 +9,8 @@
 Rewrites are deterministic given the parameters (level, seed) and never mention the perturbation itself (LIBERO-plus
 built instructions from file names, leaking "view 0 0 100 ..." into ~7,000 prompts).
 
->>> Paraphrase.rewrite_text("put the bowl on the plate", level=1, seed=3)   # e.g. "set the dish on the plate"
+>>> Paraphrase.rewrite_text("put the bowl on the plate", level=1, seed=3)
+'drop the basin on the plate'
 """
 
 from __future__ import annotations

@@ -6,7 +6,9 @@ and the shifted object must still rest on what supported it (the table, the floo
 Objects that carry another object, and stacked ones, are left where they are. Shift directions are drawn at apply
 time from the seed in the parameters, so a colliding draw is replaced reproducibly.
 
->>> params = ObjectShift.draw(np.random.default_rng(0), level=5)   # doctest: +SKIP
+>>> params = ObjectShift.draw(np.random.default_rng(0), level=5)
+>>> sorted(params)
+['seed', 'shift_m']
 """
 
 from __future__ import annotations

@@ -58,7 +58,8 @@ class Lighting(SceneEdit):
     >>> params = Lighting.draw(np.random.default_rng(0), level=1)
     >>> 0.0 <= params["severity"] <= 0.2
     True
-    >>> env = Lighting(LiberoTaskEnv("libero_goal", 3), params)  # doctest: +SKIP
+    >>> from tlcbench.bench.suites.libero import LiberoTaskEnv
+    >>> env = Lighting(LiberoTaskEnv("libero_goal", 3), params)
     """
 
     group: ClassVar[str] = "light"

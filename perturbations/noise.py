@@ -128,7 +128,10 @@ class ImageCorruption(ObservationEdit):
 class MotionBlur(ImageCorruption):
     """Straight-line motion blur: the mean of copies shifted along a centred line `length` pixels long at `angle` deg.
 
-    >>> env = MotionBlur(base_env, {"length": 12.0, "angle": 30.0, "cameras": ["image"]})  # doctest: +SKIP
+    >>> from tlcbench.bench.suites.libero import LiberoTaskEnv
+    >>> env = MotionBlur(LiberoTaskEnv("libero_spatial", 0), {"length": 12.0, "angle": 30.0, "cameras": ["image"]})
+    >>> env.transform(np.full((224, 224, 3), 128, np.uint8), "image").shape
+    (224, 224, 3)
     """
 
     name: ClassVar[str] = "motion_blur"
@@ -155,7 +158,10 @@ class MotionBlur(ImageCorruption):
 class GaussianBlur(ImageCorruption):
     """Out-of-focus blur with a gaussian of `sigma` pixels (LIBERO-plus: sigma 1..10).
 
-    >>> env = GaussianBlur(base_env, {"sigma": 4.0, "cameras": ["image"]})  # doctest: +SKIP
+    >>> from tlcbench.bench.suites.libero import LiberoTaskEnv
+    >>> env = GaussianBlur(LiberoTaskEnv("libero_spatial", 0), {"sigma": 4.0, "cameras": ["image"]})
+    >>> env.transform(np.full((224, 224, 3), 128, np.uint8), "image").shape
+    (224, 224, 3)
     """
 
     name: ClassVar[str] = "gaussian_blur"
@@ -181,7 +187,10 @@ class GaussianBlur(ImageCorruption):
 class ZoomBlur(ImageCorruption):
     """Zoom blur: the mean of the frame magnified about its centre from 1x to `max_zoom` (log-spaced zooms).
 
-    >>> env = ZoomBlur(base_env, {"max_zoom": 1.2, "cameras": ["image"]})  # doctest: +SKIP
+    >>> from tlcbench.bench.suites.libero import LiberoTaskEnv
+    >>> env = ZoomBlur(LiberoTaskEnv("libero_spatial", 0), {"max_zoom": 1.2, "cameras": ["image"]})
+    >>> env.transform(np.full((224, 224, 3), 128, np.uint8), "image").shape
+    (224, 224, 3)
     """
 
     name: ClassVar[str] = "zoom_blur"
@@ -208,7 +217,10 @@ class Fog(ImageCorruption):
     The haze map is made once per episode and camera at the frame's own size from `seed`; smaller `decay` gives a
     patchier haze (ImageNet-C's wibble decay).
 
-    >>> env = Fog(base_env, {"intensity": 2.0, "decay": 1.8, "seed": 3, "cameras": ["image"]})  # doctest: +SKIP
+    >>> from tlcbench.bench.suites.libero import LiberoTaskEnv
+    >>> env = Fog(LiberoTaskEnv("libero_spatial", 0), {"intensity": 2.0, "decay": 1.8, "seed": 3, "cameras": ["image"]})
+    >>> env.transform(np.full((224, 224, 3), 128, np.uint8), "image").shape
+    (224, 224, 3)
     """
 
     name: ClassVar[str] = "fog"
@@ -241,7 +253,10 @@ class GlassBlur(ImageCorruption):
     from `seed`, so a frame costs two small blurs and one `cv2.remap` (LIBERO-plus's per-pixel loop: 0.4-1.2 s).
 
     >>> params = {"sigma": 1.0, "max_delta": 2.0, "iterations": 2, "seed": 0, "cameras": ["image"]}
-    >>> env = GlassBlur(base_env, params)  # doctest: +SKIP
+    >>> from tlcbench.bench.suites.libero import LiberoTaskEnv
+    >>> env = GlassBlur(LiberoTaskEnv("libero_spatial", 0), params)
+    >>> env.transform(np.full((224, 224, 3), 128, np.uint8), "image").shape
+    (224, 224, 3)
     """
 
     name: ClassVar[str] = "glass_blur"
@@ -278,7 +293,10 @@ class GlassBlur(ImageCorruption):
 class GaussianNoise(ImageCorruption):
     """Additive sensor noise, `std` as a fraction of full scale, fresh every frame from a stream seeded by `seed`.
 
-    >>> env = GaussianNoise(base_env, {"std": 0.1, "seed": 5, "cameras": ["image"]})  # doctest: +SKIP
+    >>> from tlcbench.bench.suites.libero import LiberoTaskEnv
+    >>> env = GaussianNoise(LiberoTaskEnv("libero_spatial", 0), {"std": 0.1, "seed": 5, "cameras": ["image"]})
+    >>> env.transform(np.full((224, 224, 3), 128, np.uint8), "image").shape
+    (224, 224, 3)
     """
 
     name: ClassVar[str] = "gaussian_noise"
@@ -298,7 +316,10 @@ class ShotNoise(ImageCorruption):
 
     Drawn as its gaussian approximation (Poisson sampling costs ~4x more) from a stream seeded by `seed`.
 
-    >>> env = ShotNoise(base_env, {"photons": 20.0, "seed": 5, "cameras": ["image"]})  # doctest: +SKIP
+    >>> from tlcbench.bench.suites.libero import LiberoTaskEnv
+    >>> env = ShotNoise(LiberoTaskEnv("libero_spatial", 0), {"photons": 20.0, "seed": 5, "cameras": ["image"]})
+    >>> env.transform(np.full((224, 224, 3), 128, np.uint8), "image").shape
+    (224, 224, 3)
     """
 
     name: ClassVar[str] = "shot_noise"
@@ -318,7 +339,10 @@ class ShotNoise(ImageCorruption):
 class JpegCompression(ImageCorruption):
     """JPEG artifacts: encode at `quality` (1..100) and decode.
 
-    >>> env = JpegCompression(base_env, {"quality": 12, "cameras": ["image"]})  # doctest: +SKIP
+    >>> from tlcbench.bench.suites.libero import LiberoTaskEnv
+    >>> env = JpegCompression(LiberoTaskEnv("libero_spatial", 0), {"quality": 12, "cameras": ["image"]})
+    >>> env.transform(np.full((224, 224, 3), 128, np.uint8), "image").shape
+    (224, 224, 3)
     """
 
     name: ClassVar[str] = "jpeg"

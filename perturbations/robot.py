@@ -4,7 +4,9 @@ LIBERO-plus sets its perturbed joints before the init state, which then restores
 perturbation is undone. Here the offset is applied after the init state, the controller is re-synced to hold the new
 pose, and what the settle steps left of it is measured and recorded (joint drift, end-effector offset).
 
->>> params = RobotInit.draw(np.random.default_rng(0), level=2)   # magnitude 0.2 rad  # doctest: +SKIP
+>>> params = RobotInit.draw(np.random.default_rng(0), level=2)
+>>> params["magnitude_rad"]
+0.2
 """
 
 from __future__ import annotations

@@ -91,8 +91,11 @@ class LiberoTaskEnv(gym.Env):
     `request_frame(True)` before a step makes the observation after it carry `pixels`; otherwise no camera is
     rendered and `pixels` is absent.
 
-    >>> env = LiberoTaskEnv("libero_object", 0, cameras=())  # doctest: +SKIP
-    >>> obs, info = env.reset(seed=0, options={"init_state": 3})  # doctest: +SKIP
+    >>> env = LiberoTaskEnv("libero_object", 0, cameras=())
+    >>> obs, info = env.reset(seed=0, options={"init_state": 3})
+    >>> sorted(obs), info["reset"], info["instruction"]
+    (['robot_state'], 'soft', 'pick up the alphabet soup and place it in the basket')
+    >>> env.close()
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}

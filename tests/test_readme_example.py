@@ -1,0 +1,33 @@
+"""The README's plugin example, executed as written: what a plugin author copies must work."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from tlcbench.bench.suites.libero import LiberoTaskEnv
+
+README = (Path(__file__).parents[1] / "README.md").read_text()
+
+
+def _python_block_after(heading: str) -> str:
+    section = README[README.index(heading) :]
+    found = re.search(r"```python\n(.*?)```", section, re.DOTALL)
+    assert found is not None, f"no python block after {heading!r}"
+    return found.group(1)
+
+
+def test_the_plugin_example_runs_as_written() -> None:
+    namespace: dict = {}
+    exec(compile(_python_block_after("### Write your own perturbation"), "README.md", "exec"), namespace)
+    cls = namespace["ColorInvert"]
+    params = cls.draw(np.random.default_rng(0), level=3)
+    assert params == cls.draw(np.random.default_rng(0), level=3)  # a function of the generator alone
+    edit = cls(LiberoTaskEnv("libero_spatial", 0), params)  # the env is built lazily: nothing is compiled here
+    frame = np.full((8, 8, 3), 200, np.uint8)
+    inverted = edit.transform(frame, "image")
+    assert inverted.shape == frame.shape and inverted.dtype == np.uint8 and (inverted < frame).all()
+    obs = edit._edit({"pixels": {"image": frame, "image2": frame}})  # only the cameras it names
+    assert np.array_equal(obs["pixels"]["image2"], frame) and not np.array_equal(obs["pixels"]["image"], frame)
