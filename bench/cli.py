@@ -558,6 +558,7 @@ _COMMAND_MODULES = (
     "tlcbench.bench.cli_policies",
     "tlcbench.bench.cli_perf",
     "tlcbench.bench.cli_perturbations",
+    "tlcbench.bench.cli_check",
 )
 _register_command_groups()
 

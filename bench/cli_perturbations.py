@@ -100,7 +100,8 @@ def gallery(
                 if c == 0:
                     ax.set_ylabel("+".join(names) or "none", fontsize=7)
         fig.suptitle(f"{task_info.suite} task {task}: {task_info.instruction}", fontsize=9)
-        fig.tight_layout()
+        # tight_layout ignores the suptitle: keep a band for it above the first row's titles (0.4 in).
+        fig.tight_layout(rect=(0, 0, 1, 1 - 0.4 / fig.get_figheight()))
         fig.savefig(out, dpi=110)
     finally:
         plt.close(fig)

@@ -55,11 +55,14 @@ class PerturbationSpec:
     variant_index: int = 0  # several draws of the same perturbation and level
     # Parameters per composed part that a suite fixed (LIBERO-plus's official variants): nothing is drawn.
     params: Mapping[str, Any] | None = field(default=None, hash=False)
+    versions: tuple[int, ...] = ()  # each composed part's class version (perturbations.base.Perturbation.version)
 
     def to_dict(self) -> dict[str, Any]:
         out = {"group": self.group, "name": self.name, "level": self.level, "variant_index": self.variant_index}
         if self.params is not None:  # only then: the identities of drawn perturbations stay as they were
             out["params"] = self.params
+        if any(v > 1 for v in self.versions):  # version 1 is what keys were before versions existed
+            out["versions"] = list(self.versions)
         return out
 
     @property
@@ -216,6 +219,7 @@ class RunSpec:
     def perturbation_cells(self) -> list[PerturbationSpec]:
         """What every (task, init state) meets: each choice at each level, `variants` times; or the grid's cells."""
         from tlcbench.bench.perturbing import GRIDS, describe
+        from tlcbench.bench.registry import PERTURBATIONS
 
         if self.grid is not None:
             cells = GRIDS[self.grid]()["cells"]
@@ -226,7 +230,8 @@ class RunSpec:
         specs = []
         for choice, level, variant in cells:
             group, name = describe(choice)
-            specs.append(PerturbationSpec(group=group, name=name, level=level, variant_index=variant))
+            versions = tuple(int(getattr(PERTURBATIONS.get(n), "version", 1)) for n in choice)
+            specs.append(PerturbationSpec(group, name, level, variant, versions=versions))
         return specs
 
     def selected_tasks(self, suite: SuiteLike) -> list[TaskInfo]:

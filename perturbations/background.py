@@ -107,7 +107,16 @@ class SurfaceTexture(SceneEdit):
             if tex not in shared and self._repaint(scene, tex, rng):
                 scene.upload_texture(tex)
                 changed.append(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_TEXTURE, tex) or str(tex))
-        return {"applied": bool(changed), "surface": surface, "textures": changed, "shared_skipped": len(shared)}
+        geoms = [g for g in range(m.ngeom) if int(m.geom_matid[g]) in set(mats)]
+        # A surface no camera sees changes nothing the policy gets: the record says so (None: nothing renders).
+        seen = scene.cameras_see_geoms(geoms) if changed else False
+        return {
+            "applied": bool(changed),
+            "surface": surface,
+            "textures": changed,
+            "shared_skipped": len(shared),
+            "seen_by_cameras": seen,
+        }
 
     def _repaint(self, scene: Scene, tex: int, rng: np.random.Generator) -> bool:
         m = scene.model

@@ -60,6 +60,9 @@ class Perturbation(gym.Wrapper):
     levels: ClassVar[tuple[int, ...]] = LEVELS
     # False for perturbations whose parameters a suite fixes (LIBERO-plus's official variants): not in --perturb.
     selectable: ClassVar[bool] = True
+    # Bumped whenever `draw` or `apply` changes what an episode meets: it is part of the episode key (above 1), so a
+    # resumed run never files an episode of the new code under the key of the old one.
+    version: ClassVar[int] = 1
 
     def __init__(self, env: gym.Env, params: dict[str, Any]) -> None:
         super().__init__(env)

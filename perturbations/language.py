@@ -154,6 +154,7 @@ class Paraphrase(InstructionEdit):
     group: ClassVar[str] = "language"
     name: ClassVar[str] = "paraphrase"
     description: ClassVar[str] = "instruction rewrites: synonyms, frames, distractor clauses, indirect phrasing"
+    version: ClassVar[int] = 2  # 2: a synonym never keeps the word it replaces ("platter plate")
 
     @classmethod
     def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:

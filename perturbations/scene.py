@@ -88,6 +88,9 @@ class Scene(Protocol):
     def set_rest_pose_target(self, joint_qpos: np.ndarray) -> None:
         """Give the controller's nullspace term a new rest pose without moving the arm (LIBERO-plus's robot init)."""
 
+    def cameras_see_geoms(self, geom_ids: list[int]) -> bool | None:
+        """Whether a camera the episode renders sees any of these geoms now (None: nothing renders)."""
+
     def texture_texels(self, texture_id: int) -> np.ndarray:
         """The writable (height, width, channels) texels of a texture in `model.tex_data`.
 

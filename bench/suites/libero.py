@@ -301,6 +301,33 @@ class LiberoTaskEnv(gym.Env):
     def set_rest_pose_target(self, joint_qpos: np.ndarray) -> None:
         self._env.env.robots[0].controller.update_initial_joints(np.asarray(joint_qpos, dtype=float))
 
+    def cameras_see_geoms(self, geom_ids: list[int]) -> bool | None:
+        """A segmentation render of each camera the episode renders (the flags are restored after it): whether one
+        of `geom_ids` covers a pixel. Rendering changes no simulation state, so the episode is unchanged."""
+        import mujoco
+
+        if not self.cameras or self._make_gl_current() is None:
+            return None
+        wanted = {int(g) for g in geom_ids}
+        context = self.sim._render_context_offscreen
+        size = self.image_size
+        rgb = np.empty((size, size, 3), dtype=np.uint8)
+        for camera in self.cameras:
+            context.render(size, size, camera_id=self.sim.model.camera_name2id(camera), segmentation=True)
+            mujoco.mjr_readPixels(rgb=rgb, depth=None, viewport=mujoco.MjrRect(0, 0, size, size), con=context.con)
+            # The colour is the scene-geom index + 1, over three bytes (robosuite's own decoding overflows uint8).
+            ids = (
+                rgb[..., 0].astype(np.int64)
+                + (rgb[..., 1].astype(np.int64) << 8)
+                + (rgb[..., 2].astype(np.int64) << 16)
+            )
+            for index in np.unique(ids) - 1:
+                if 0 <= index < context.scn.ngeom:
+                    g = context.scn.geoms[int(index)]
+                    if g.objtype == mujoco.mjtObj.mjOBJ_GEOM and int(g.objid) in wanted:
+                        return True
+        return False
+
     def texture_texels(self, texture_id: int) -> np.ndarray:
         """Writable texels of a texture; the originals are kept and put back before the next episode."""
         return self._textures.edit(self.model, texture_id)

@@ -102,3 +102,25 @@ def test_headless_chromium_shows_the_table(report: Path, tmp_path: Path) -> None
     assert "+37.50 pp, p=0.375" in dom
     # OURS failed only v7 and v8 (camera): 2 of the 25 episodes match every word of the filter.
     assert re.search(r'<span id="episode-count">2 of 25 episodes</span>', dom), dom[-3000:]
+
+
+def test_no_figure_of_the_report_is_empty(report: Path, tmp_path: Path) -> None:
+    """Every figure carries ink: axes, bars or lines, not a blank canvas (what Chromium shows is what is embedded)."""
+    import base64
+    import io
+
+    html = report.read_text()
+    images = re.findall(r'<figure><img alt="([^"]*)" src="data:image/png;base64,([^"]+)"', html)
+    assert len(images) == 2
+    for title, data in images:
+        pixels = np.asarray(Image.open(io.BytesIO(base64.b64decode(data))).convert("L"), dtype=float)
+        ink = (pixels < 128).mean()
+        assert ink > 0.01, f"figure '{title}' is empty ({ink:.2%} dark pixels)"
+        # Data beyond axes and labels: more than two grey levels in use (bars or lines drawn in colour).
+        assert len(np.unique(pixels.round())) > 10, f"figure '{title}' shows no data"
+    # Chromium decodes and lays out both figures: they appear in the page it renders.
+    dom = subprocess.run(
+        [chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'p'}", "--dump-dom", report.as_uri()],
+        capture_output=True, text=True, timeout=60, check=True,
+    ).stdout  # fmt: skip
+    assert dom.count("<figure><img") == 2
