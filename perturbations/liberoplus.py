@@ -47,21 +47,22 @@ __all__ = [
 ROBOT_INIT_MODES = ("official", "held")
 
 
-def _fixed(cls: type) -> Any:
-    raise TypeError(f"{cls.__name__} takes the parameters of an official LIBERO-plus variant; it draws none")
+class _FixedParameters:
+    """Parameters come from an official variant's name, never from a level: not offered by `--perturb`."""
+
+    selectable: ClassVar[bool] = False
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
+        raise TypeError(f"{cls.__name__} takes the parameters of an official LIBERO-plus variant; it draws none")
 
 
-class AgentviewPose(SceneEdit):
+class AgentviewPose(_FixedParameters, SceneEdit):
     """The agentview camera put at an absolute pose (pos, quat wxyz normalised); the wrist camera is untouched."""
 
     group: ClassVar[str] = "camera"
     name: ClassVar[str] = "liberoplus_camera"
     description: ClassVar[str] = "LIBERO-plus's agentview pose of an official variant"
-    selectable: ClassVar[bool] = False
-
-    @classmethod
-    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
-        return _fixed(cls)
 
     def apply(self, scene: Scene) -> dict[str, Any]:
         m = scene.model
@@ -74,17 +75,12 @@ class AgentviewPose(SceneEdit):
         return {"camera_pos": [float(v) for v in m.cam_pos[cid]], "camera_quat": [float(v) for v in m.cam_quat[cid]]}
 
 
-class RobotInitPose(SceneEdit):
+class RobotInitPose(_FixedParameters, SceneEdit):
     """The arm's LIBERO-plus init pose `joints`, in mode `official` (nullspace target only) or `held`."""
 
     group: ClassVar[str] = "robot"
     name: ClassVar[str] = "liberoplus_robot"
     description: ClassVar[str] = "LIBERO-plus's robot init pose of an official variant (official or held)"
-    selectable: ClassVar[bool] = False
-
-    @classmethod
-    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
-        return _fixed(cls)
 
     def apply(self, scene: Scene) -> dict[str, Any]:
         mode = self.params["mode"]
@@ -108,7 +104,7 @@ class RobotInitPose(SceneEdit):
         measured["distance_to_pose_rad"] = float(np.linalg.norm(q - self._target))
 
 
-class LiberoPlusNoise(ObservationEdit):
+class LiberoPlusNoise(_FixedParameters, ObservationEdit):
     """A LIBERO-plus corruption (`kind`, `severity`, its parameters) of the agentview image, every frame.
 
     The random part of a frame (blur angle, fog map, glass shuffle) comes from (`seed`, step), so a frame is the
@@ -118,12 +114,7 @@ class LiberoPlusNoise(ObservationEdit):
     group: ClassVar[str] = "noise"
     name: ClassVar[str] = "liberoplus_noise"
     description: ClassVar[str] = "LIBERO-plus's image corruption of an official variant (agentview)"
-    selectable: ClassVar[bool] = False
     steps_since_reset = 0  # env steps since the last reset: which frame of the episode an image is
-
-    @classmethod
-    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
-        return _fixed(cls)
 
     @classmethod
     def bind(cls, params: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
@@ -142,33 +133,23 @@ class LiberoPlusNoise(ObservationEdit):
         return corrupt(image, self.params["kind"], self.params["corruption"], rng)
 
 
-class FixedInstruction(InstructionEdit):
+class FixedInstruction(_FixedParameters, InstructionEdit):
     """The policy is given `instruction` (`source`: the variant's rewrite, or LIBERO-plus's file-name text)."""
 
     group: ClassVar[str] = "language"
     name: ClassVar[str] = "liberoplus_language"
     description: ClassVar[str] = "LIBERO-plus's instruction of an official variant"
-    selectable: ClassVar[bool] = False
-
-    @classmethod
-    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
-        return _fixed(cls)
 
     def rewrite(self, instruction: str) -> str:
         return str(self.params["instruction"])
 
 
-class LayoutVariant(SceneEdit):
+class LayoutVariant(_FixedParameters, SceneEdit):
     """A layout variant's scene comes from its own BDDL and init state; this records where its objects start."""
 
     group: ClassVar[str] = "layout"
     name: ClassVar[str] = "liberoplus_layout"
     description: ClassVar[str] = "LIBERO-plus's layout of an official variant (its own BDDL and init state)"
-    selectable: ClassVar[bool] = False
-
-    @classmethod
-    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
-        return _fixed(cls)
 
     def apply(self, scene: Scene) -> dict[str, Any]:
         m, d = scene.model, scene.data
@@ -179,18 +160,13 @@ class LayoutVariant(SceneEdit):
         return {"object_positions": starts}
 
 
-class SceneFiles(SceneEdit):
+class SceneFiles(_FixedParameters, SceneEdit):
     """A variant's scene was compiled from these files (scene XML, floor and wall styles and their textures, new
     objects); the suite builds it, this only records them. It edits and measures nothing."""
 
     group: ClassVar[str] = "scene"
     name: ClassVar[str] = "liberoplus_scene"
     description: ClassVar[str] = "LIBERO-plus's scene of an official variant (its scene XML, textures, new objects)"
-    selectable: ClassVar[bool] = False
-
-    @classmethod
-    def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
-        return _fixed(cls)
 
     def apply(self, scene: Scene) -> dict[str, Any]:
         return {}
