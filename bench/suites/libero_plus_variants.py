@@ -62,8 +62,9 @@ _SUFFIXES: tuple[tuple[str, re.Pattern[str]], ...] = tuple(
 )
 
 
-class LiberoPlusDataError(RuntimeError):
-    """The wheel holding LIBERO-plus's variant data is missing, of another version, or lacks a file."""
+class LiberoPlusDataError(ValueError):
+    """The wheel holding LIBERO-plus's variant data is missing, of another version, or lacks a file (a ValueError:
+    the CLI says it in one line)."""
 
 
 @cache

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -105,3 +106,28 @@ def _base_tasks(part: str) -> tuple:
     from tlcbench.bench.suites.libero_tasks import suite_tasks
 
     return suite_tasks(part)
+
+
+def test_a_missing_or_other_version_wheel_is_one_clear_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    from importlib import metadata
+
+    from tlcbench.bench.suites import libero_plus_variants as variants
+
+    class Other:
+        version = "0.1.4"
+
+    def missing(name: str) -> object:
+        raise metadata.PackageNotFoundError(name)
+
+    for fake, expected in (
+        (missing, "is not installed: run `make setup`"),
+        (lambda name: Other(), "0.1.4 is installed"),
+    ):
+        variants.package_root.cache_clear()
+        monkeypatch.setattr(variants.metadata, "distribution", fake)
+        with pytest.raises(variants.LiberoPlusDataError, match=re.escape(expected)) as caught:
+            variants.package_root()
+        assert "\n" not in str(caught.value) and isinstance(caught.value, ValueError)
+    monkeypatch.undo()
+    variants.package_root.cache_clear()
+    assert (variants.package_root() / "benchmark").is_dir()
