@@ -34,6 +34,7 @@ __all__ = [
     "STATUSES",
     "STATUS_ERROR",
     "STATUS_OK",
+    "TIMING_FIELDS",
     "VIDEOS_DIR",
     "Tally",
     "frame_path",
@@ -73,6 +74,9 @@ RECORD_FIELDS = (
     "sim_s",
     "policy_s",
 )
+
+# Fields that differ between two runs of the same episode (which invocation, how long it took): all others are equal.
+TIMING_FIELDS = ("run_id", "wall_s", "sim_s", "policy_s")
 
 
 def frame_path(run: Path, key: str) -> Path:
