@@ -98,7 +98,7 @@ class LiberoTaskEnv(gym.Env):
     >>> env.close()
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}  # LIBERO steps at 20 Hz
 
     def __init__(
         self,
@@ -113,6 +113,8 @@ class LiberoTaskEnv(gym.Env):
         reuse_scene: bool = True,
         bddl_file: str | None = None,
         load_init_states: Callable[[], np.ndarray] | None = None,
+        render_every_step: bool = False,
+        render_mode: str | None = None,
         scene_options: Callable[[], Mapping[str, Any]] | None = None,
     ) -> None:
         unknown = [c for c in cameras if c not in CAMERA_KEYS]
@@ -127,6 +129,12 @@ class LiberoTaskEnv(gym.Env):
         self.settle_steps = settle_steps
         self.max_steps = max_steps if max_steps is not None else MAX_STEPS[suite]
         self.reuse_scene = reuse_scene
+        # A plain Gymnasium user's env (gym.make ids) renders every frame; the harness asks only for those it needs.
+        self.render_every_step = render_every_step
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
+        self._last_frames: dict[str, np.ndarray] = {}
         # Another scene of the task (a LIBERO-plus layout variant): its own BDDL file and init states.
         self.bddl_file = bddl_file
         self._load_init_states_from = load_init_states
@@ -179,7 +187,7 @@ class LiberoTaskEnv(gym.Env):
         # Scene perturbations act here: after set_init_state (which overwrites qpos) and before settling.
         for hook in [*self._reset_hooks, *options.get("scene_hooks", ())]:
             hook(self)
-        render_first = bool(options.get("render", False)) and bool(self.cameras)
+        render_first = bool(options.get("render", self.render_every_step)) and bool(self.cameras)
         raw = None
         for i in range(self.settle_steps):
             self._render_next = render_first and i == self.settle_steps - 1
@@ -200,6 +208,8 @@ class LiberoTaskEnv(gym.Env):
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (7,):
             raise ValueError(f"expected an action of shape (7,), got {action.shape}")
+        if self.render_every_step:
+            self._render_next = bool(self.cameras)
         rendered = self._render_next
         raw, reward, _, info = self._env.step(action)
         self._render_next = False
@@ -222,6 +232,12 @@ class LiberoTaskEnv(gym.Env):
             raise SimulationUnstableError(
                 f"simulation unstable at step {self._steps} ({', '.join(bad) or 'NaN state'})"
             )
+
+    def render(self) -> np.ndarray | None:
+        """With render_mode "rgb_array": the last rendered frame of the first camera (as robosuite renders it)."""
+        if self.render_mode != "rgb_array" or not self._last_frames:
+            return None
+        return self._last_frames[CAMERA_KEYS[self.cameras[0]]]
 
     def request_frame(self, render: bool) -> None:
         """Whether the observation after the next step must carry camera images."""
@@ -454,6 +470,7 @@ class LiberoTaskEnv(gym.Env):
         }
         if rendered:
             obs["pixels"] = {CAMERA_KEYS[c]: np.asarray(raw[f"{c}_image"]) for c in self.cameras}
+            self._last_frames = obs["pixels"]
         if self.privileged:
             obs["privileged"] = self.privileged_state()
         return obs
