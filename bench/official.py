@@ -18,7 +18,7 @@ from typing import Any
 from tlcbench.bench.episodes import NO_PERTURBATION, EpisodeSpec, PerturbationSpec, RunSpec
 from tlcbench.bench.registry import UnknownNameError
 from tlcbench.bench.suites.libero_plus import ASSETS_REASON, LiberoPlusSuite, sample_variants
-from tlcbench.bench.suites.libero_plus_scenes import check_assets
+from tlcbench.bench.suites.libero_plus_assets import check_assets
 from tlcbench.bench.suites.libero_plus_variants import CATEGORIES, Variant
 from tlcbench.policies.base import PolicyIdentity
 

@@ -28,8 +28,9 @@ from typing import Any, ClassVar
 import numpy as np
 
 from tlcbench.bench.suites.libero import CAMERA_KEYS, MAX_STEPS, LiberoTaskEnv
+from tlcbench.bench.suites.libero_plus_assets import check_assets, runnable, scene_options
 from tlcbench.bench.suites.libero_plus_poses import agentview_pose, robot_init_qpos
-from tlcbench.bench.suites.libero_plus_scenes import check_assets, runnable, scene_options, variant_scene
+from tlcbench.bench.suites.libero_plus_scenes import variant_scene
 from tlcbench.bench.suites.libero_plus_variants import (
     DEFAULT_VIEW,
     Variant,

@@ -20,15 +20,8 @@ import pytest
 from cli_helpers import run_tlcbench
 
 from tlcbench.bench.registry import PERTURBATIONS, SUITES
-from tlcbench.bench.suites.libero_plus_scenes import (
-    ASSETS_OPTION,
-    STYLE_ALIAS,
-    MissingAssetsError,
-    check_assets,
-    problem_scene,
-    runnable,
-    variant_scene,
-)
+from tlcbench.bench.suites.libero_plus_assets import ASSETS_OPTION, check_assets, runnable
+from tlcbench.bench.suites.libero_plus_scenes import STYLE_ALIAS, MissingAssetsError, problem_scene, variant_scene
 from tlcbench.bench.suites.libero_plus_variants import load_pruned_init, official_variants
 from tlcbench.bench.suites.libero_tasks import quiet_imports
 
