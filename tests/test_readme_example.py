@@ -31,3 +31,13 @@ def test_the_plugin_example_runs_as_written() -> None:
     assert inverted.shape == frame.shape and inverted.dtype == np.uint8 and (inverted < frame).all()
     obs = edit._edit({"pixels": {"image": frame, "image2": frame}})  # only the cameras it names
     assert np.array_equal(obs["pixels"]["image2"], frame) and not np.array_equal(obs["pixels"]["image"], frame)
+
+
+def test_the_gymnasium_example_runs_as_written() -> None:
+    namespace: dict = {}
+    exec(compile(_python_block_after("## Plain Gymnasium use"), "README.md", "exec"), namespace)
+    obs, env = namespace["obs"], namespace["env"]
+    try:
+        assert obs["pixels"]["image"].shape == (128, 128, 3) and not namespace["terminated"]
+    finally:
+        env.close()

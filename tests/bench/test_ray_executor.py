@@ -102,13 +102,15 @@ def test_a_dead_actor_is_an_error_record_then_retried_on_a_fresh_actor(ray_clust
     assert sorted((r["status"], r["retries"]) for r in retried) == [("ok", 0), ("ok", 1)]
 
 
-def test_a_local_run_resumes_on_ray_to_the_same_records(ray_cluster: dict[str, Any], tmp_path: Path) -> None:
+def _local_then_resumed_on_ray(
+    ray_cluster: dict[str, Any], tmp_path: Path, args: list[str], kept: int
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The records of a local run, and of the same run resumed on Ray after only its first `kept` were stored."""
     env = {**os.environ, **RAY_ENV, "MUJOCO_GL": "egl"}
-    args = ["run", "--policy", "random", "--suite", SUITE, "--tasks", "0", "--episodes", "2", "--max-steps", "5"]
 
     def run(out: Path, *extra: str) -> list[dict[str, Any]]:
         done = subprocess.run(
-            [TLCBENCH, *args, "--out", str(out), *extra], env=env, capture_output=True, text=True, timeout=300
+            [TLCBENCH, *args, "--out", str(out), *extra], env=env, capture_output=True, text=True, timeout=600
         )
         assert done.returncode == 0, done.stderr
         return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
@@ -117,9 +119,14 @@ def test_a_local_run_resumes_on_ray_to_the_same_records(ray_cluster: dict[str, A
     resumed = tmp_path / "resumed"
     shutil.copytree(tmp_path / "local", resumed)
     lines = (resumed / "episodes.jsonl").read_text().splitlines(keepends=True)
-    (resumed / "episodes.jsonl").write_text(lines[0])  # as if the driver was killed after one episode
-    ray_args = ["--executor", "ray", "--address", ray_cluster["address"], "--workers", "2"]
-    assert by_key(run(resumed, *ray_args)) == by_key(local)
+    (resumed / "episodes.jsonl").write_text("".join(lines[:kept]))  # as if the driver was killed then
+    return local, run(resumed, "--executor", "ray", "--address", ray_cluster["address"], "--workers", "2")
+
+
+def test_a_local_run_resumes_on_ray_to_the_same_records(ray_cluster: dict[str, Any], tmp_path: Path) -> None:
+    args = ["run", "--policy", "random", "--suite", SUITE, "--tasks", "0", "--episodes", "2", "--max-steps", "5"]
+    local, resumed = _local_then_resumed_on_ray(ray_cluster, tmp_path, args, kept=1)
+    assert by_key(resumed) == by_key(local)
 
 
 def test_a_hung_actor_is_killed_at_the_timeout_and_replaced(ray_cluster: dict[str, Any]) -> None:
@@ -131,23 +138,9 @@ def test_a_hung_actor_is_killed_at_the_timeout_and_replaced(ray_cluster: dict[st
 
 def test_official_variants_resume_on_ray_to_the_same_records(ray_cluster: dict[str, Any], tmp_path: Path) -> None:
     """LIBERO-plus variants of every runnable category (two share a scene, a layout has its own)."""
-    env = {**os.environ, **RAY_ENV, "MUJOCO_GL": "egl"}
     # libero_object: camera 703, 896; robot 249; noise 1429; language 1100; layout (level) 1932.
     args = ["run", "--policy", "random", "--suite", "libero_plus_object", "--tasks", "703,896,249,1429,1100,1932",
             "--max-steps", "5"]  # fmt: skip
-
-    def run(out: Path, *extra: str) -> list[dict[str, Any]]:
-        done = subprocess.run(
-            [TLCBENCH, *args, "--out", str(out), *extra], env=env, capture_output=True, text=True, timeout=600
-        )
-        assert done.returncode == 0, done.stderr
-        return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-
-    local = run(tmp_path / "local")
+    local, resumed = _local_then_resumed_on_ray(ray_cluster, tmp_path, args, kept=2)
     assert {r["official"]["category"] for r in local} == {"camera", "robot", "noise", "language", "layout"}
-    resumed = tmp_path / "resumed"
-    shutil.copytree(tmp_path / "local", resumed)
-    lines = (resumed / "episodes.jsonl").read_text().splitlines(keepends=True)
-    (resumed / "episodes.jsonl").write_text("".join(lines[:2]))  # as if the driver was killed after two
-    ray_args = ["--executor", "ray", "--address", ray_cluster["address"], "--workers", "2"]
-    assert by_key(run(resumed, *ray_args)) == by_key(local)
+    assert by_key(resumed) == by_key(local)
