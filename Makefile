@@ -38,8 +38,9 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q
 
+# ruff over everything; mypy --strict over the public contracts (the files listed in pyproject's [tool.mypy]).
 lint: setup
-	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
+	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check . && $(VENV)/bin/mypy
 
 format: setup
 	$(VENV)/bin/ruff check --fix . && $(VENV)/bin/ruff format .

@@ -17,27 +17,19 @@ import hashlib
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from tlcbench.policies.base import PolicyIdentity, TaskInfo
 
-__all__ = ["MAX_EPISODES", "EpisodeSpec", "PerturbationSpec", "RunSpec", "SuiteLike"]
+if TYPE_CHECKING:
+    from tlcbench.bench.suites.protocol import Suite
+
+__all__ = ["MAX_EPISODES", "EpisodeSpec", "PerturbationSpec", "RunSpec"]
 
 # LIBERO ships 50 init states per task; an episode index is an init state index.
 MAX_EPISODES = 50
-
-
-class SuiteLike(Protocol):
-    """What expansion needs from a suite of the SUITES registry."""
-
-    name: str
-    parts: tuple[str, ...]
-
-    def tasks(self, part: str) -> tuple[TaskInfo, ...]: ...
-
-    def max_steps(self, part: str) -> int: ...
 
 
 def _digest(value: Any) -> str:
@@ -234,12 +226,12 @@ class RunSpec:
             specs.append(PerturbationSpec(group, name, level, variant, versions=versions))
         return specs
 
-    def selected_tasks(self, suite: SuiteLike) -> list[TaskInfo]:
+    def selected_tasks(self, suite: Suite) -> list[TaskInfo]:
         """The selected tasks in suite-part order; ValueError naming the valid range for an unknown task id."""
         unknown_parts = sorted(set(self.tasks or {}) - set(suite.parts))
         if unknown_parts:
             raise ValueError(f"suite '{suite.name}' has no part(s) {', '.join(unknown_parts)}")
-        selected = []
+        selected: list[TaskInfo] = []
         for part in suite.parts:
             tasks = suite.tasks(part)
             ids = (self.tasks or {}).get(part)
@@ -252,13 +244,14 @@ class RunSpec:
                 selected.append(tasks[task_id])
         return selected
 
-    def expand(self, suite: SuiteLike, policy: PolicyIdentity) -> list[EpisodeSpec]:
+    def expand(self, suite: Suite, policy: PolicyIdentity) -> list[EpisodeSpec]:
         """Every episode of the run, in a deterministic order: suite part, task (as selected), init state,
         perturbation cell. On an official-variant suite: one episode per selected variant (`expand_official`)."""
         if getattr(suite, "official", False):
             from tlcbench.bench.official import expand_official
 
-            return expand_official(self, suite, policy)
+            episodes: list[EpisodeSpec] = expand_official(self, suite, policy)
+            return episodes
         cells = self.perturbation_cells()
         return [
             EpisodeSpec(

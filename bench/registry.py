@@ -16,7 +16,12 @@ from __future__ import annotations
 import difflib
 from collections.abc import Callable
 from importlib.metadata import EntryPoint, entry_points
-from typing import Any
+from typing import TYPE_CHECKING, cast
+
+if TYPE_CHECKING:
+    from tlcbench.bench.suites.protocol import Suite
+    from tlcbench.perturbations.base import Perturbation
+    from tlcbench.policies.base import PolicyFactory
 
 __all__ = ["PERTURBATIONS", "POLICIES", "SUITES", "PluginLoadError", "Registry", "UnknownNameError", "closest_first"]
 
@@ -79,7 +84,7 @@ class Registry[T]:
         except Exception as exc:  # a broken plugin must name itself, not crash the CLI with a traceback
             raise PluginLoadError(f"{self.kind} '{name}' ({entry.value}) failed to import: {exc}") from exc
         self._loaded[name] = obj
-        return obj
+        return cast("T", obj)  # what an entry point declares is taken on trust, as its plugin states it
 
     def check(self, name: str) -> None:
         """Raise UnknownNameError unless `name` is known (without importing it)."""
@@ -87,6 +92,6 @@ class Registry[T]:
             raise UnknownNameError(self.kind, name, self.names())
 
 
-SUITES: Registry[Any] = Registry("suite", "tlcbench.suites")
-POLICIES: Registry[Any] = Registry("policy", "tlcbench.policies")
-PERTURBATIONS: Registry[Any] = Registry("perturbation", "tlcbench.perturbations")
+SUITES: Registry[Suite] = Registry("suite", "tlcbench.suites")
+POLICIES: Registry[PolicyFactory] = Registry("policy", "tlcbench.policies")
+PERTURBATIONS: Registry[type[Perturbation]] = Registry("perturbation", "tlcbench.perturbations")

@@ -19,16 +19,19 @@ Three kinds act through three doors only:
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, ClassVar
+from typing import Any, ClassVar, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
+import numpy.typing as npt
 
 from tlcbench.perturbations.scene import Scene
 
 __all__ = [
     "LEVELS",
+    "Action",
     "InstructionEdit",
+    "Observation",
     "ObservationEdit",
     "Perturbation",
     "SceneEdit",
@@ -37,6 +40,9 @@ __all__ = [
 ]
 
 LEVELS = (1, 2, 3, 4, 5)
+# What a suite env observes (robot_state, pixels, privileged) and takes (a 7-dim action).
+type Observation = dict[str, Any]
+type Action = npt.NDArray[Any]
 
 
 def check_level(level: int) -> None:
@@ -51,7 +57,7 @@ def level_range(level: int, low: float, high: float) -> tuple[float, float]:
     return low + step * (level - 1), low + step * level
 
 
-class Perturbation(gym.Wrapper):
+class Perturbation(gym.Wrapper[Observation, Action, Observation, Action]):
     """Base of every perturbation: class metadata, parameter drawing, and the stored parameters."""
 
     group: ClassVar[str] = ""
@@ -64,7 +70,7 @@ class Perturbation(gym.Wrapper):
     # resumed run never files an episode of the new code under the key of the old one.
     version: ClassVar[int] = 1
 
-    def __init__(self, env: gym.Env, params: dict[str, Any]) -> None:
+    def __init__(self, env: gym.Env[Observation, Action], params: dict[str, Any]) -> None:
         super().__init__(env)
         self.params = dict(params)
 
@@ -78,7 +84,9 @@ class Perturbation(gym.Wrapper):
         """Complete parameters a suite fixed with what is random per episode (default: nothing is)."""
         return dict(params)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Observation, dict[str, Any]]:
         return self.env.reset(seed=seed, options=options)
 
 
@@ -93,7 +101,9 @@ class SceneEdit(Perturbation):
         """Apply `self.params` to the live scene; returns measurements worth recording (may be empty)."""
         raise NotImplementedError
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Observation, dict[str, Any]]:
         options = dict(options or {})
         hooks: list[Callable[[Scene], None]] = list(options.get("scene_hooks", ()))
         measured: dict[str, Any] = {}
@@ -106,14 +116,14 @@ class SceneEdit(Perturbation):
         info.setdefault("perturbation_measured", {}).update(measured)
         return obs, info
 
-    def after_settle(self, scene: Any, measured: dict[str, Any]) -> None:
+    def after_settle(self, scene: Scene, measured: dict[str, Any]) -> None:
         """Measure what the settle steps left of the edit (default: nothing)."""
 
 
 class ObservationEdit(Perturbation):
     """Transforms camera images, every step they are rendered."""
 
-    def transform(self, image: np.ndarray, camera: str) -> np.ndarray:
+    def transform(self, image: npt.NDArray[np.uint8], camera: str) -> npt.NDArray[np.uint8]:
         raise NotImplementedError
 
     def _edit(self, obs: dict[str, Any]) -> dict[str, Any]:
@@ -124,12 +134,14 @@ class ObservationEdit(Perturbation):
         edited = {k: (self.transform(v, k) if cameras is None or k in cameras else v) for k, v in pixels.items()}
         return {**obs, "pixels": edited}
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Observation, dict[str, Any]]:
         self.start_episode()
         obs, info = self.env.reset(seed=seed, options=options)
         return self._edit(obs), info
 
-    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+    def step(self, action: Action) -> tuple[Observation, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         return self._edit(obs), reward, terminated, truncated, info
 
@@ -143,7 +155,9 @@ class InstructionEdit(Perturbation):
     def rewrite(self, instruction: str) -> str:
         raise NotImplementedError
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Observation, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         info = dict(info)
         info["instruction"] = self.rewrite(info["instruction"])

@@ -7,31 +7,36 @@ MuJoCo suite can too) so every scene perturbation works unchanged on any suite t
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
+import numpy.typing as npt
+
+if TYPE_CHECKING:
+    import mujoco
 
 __all__ = ["PlacementRegion", "Scene", "collision_geoms_by_root", "geom_corners", "geom_world_boxes"]
 
 _CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
 
 
-def collision_geoms_by_root(model: Any) -> dict[int, np.ndarray]:
+def collision_geoms_by_root(model: mujoco.MjModel) -> dict[int, npt.NDArray[Any]]:
     """Root body id (an object, a fixture, the robot) -> indexes of its collision geoms."""
     collides = np.flatnonzero((model.geom_contype != 0) | (model.geom_conaffinity != 0))
     roots = model.body_rootid[model.geom_bodyid[collides]]
     return {int(r): collides[roots == r] for r in np.unique(roots)}
 
 
-def geom_corners(model: Any, data: Any, geoms: np.ndarray) -> np.ndarray:
+def geom_corners(model: mujoco.MjModel, data: mujoco.MjData, geoms: npt.NDArray[Any]) -> npt.NDArray[Any]:
     """World positions (n, 8, 3) of the corners of each geom's local bounding box."""
     aabb = model.geom_aabb[geoms]  # (n, 6): local center, half-size
     local = aabb[:, None, :3] + aabb[:, None, 3:] * _CORNERS[None]
     rot = data.geom_xmat[geoms].reshape(-1, 3, 3)
-    return np.einsum("nij,nkj->nki", rot, local) + data.geom_xpos[geoms][:, None, :]
+    corners: npt.NDArray[Any] = np.einsum("nij,nkj->nki", rot, local) + data.geom_xpos[geoms][:, None, :]
+    return corners
 
 
-def geom_world_boxes(model: Any, data: Any, geoms: np.ndarray) -> np.ndarray:
+def geom_world_boxes(model: mujoco.MjModel, data: mujoco.MjData, geoms: npt.NDArray[Any]) -> npt.NDArray[Any]:
     """World-frame axis-aligned bounds (n, 2, 3) of each geom."""
     if not len(geoms):
         return np.empty((0, 2, 3))
@@ -44,8 +49,8 @@ class PlacementRegion:
     """An axis-aligned box (world frame) inside which an object may be placed."""
 
     name: str
-    center: np.ndarray  # (3,)
-    half_size: np.ndarray  # (3,)
+    center: npt.NDArray[Any]  # (3,)
+    half_size: npt.NDArray[Any]  # (3,)
 
 
 @runtime_checkable
@@ -57,11 +62,11 @@ class Scene(Protocol):
     perturbation that edits them sets `needs_rebuild` (see perturbations.base.SceneEdit)."""
 
     @property
-    def model(self) -> Any:
+    def model(self) -> mujoco.MjModel:
         """The raw `mujoco.MjModel` of the current episode."""
 
     @property
-    def data(self) -> Any:
+    def data(self) -> mujoco.MjData:
         """The raw `mujoco.MjData` of the current episode."""
 
     def forward(self) -> None:
@@ -82,16 +87,16 @@ class Scene(Protocol):
     def robot_joint_qpos_indexes(self) -> list[int]:
         """qpos indexes of the arm joints."""
 
-    def resync_controller(self, joint_qpos: np.ndarray) -> None:
+    def resync_controller(self, joint_qpos: npt.NDArray[Any]) -> None:
         """Make the controller hold `joint_qpos` as its new rest pose (after editing the arm joints)."""
 
-    def set_rest_pose_target(self, joint_qpos: np.ndarray) -> None:
+    def set_rest_pose_target(self, joint_qpos: npt.NDArray[Any]) -> None:
         """Give the controller's nullspace term a new rest pose without moving the arm (LIBERO-plus's robot init)."""
 
     def cameras_see_geoms(self, geom_ids: list[int]) -> bool | None:
         """Whether a camera the episode renders sees any of these geoms now (None: nothing renders)."""
 
-    def texture_texels(self, texture_id: int) -> np.ndarray:
+    def texture_texels(self, texture_id: int) -> npt.NDArray[Any]:
         """The writable (height, width, channels) texels of a texture in `model.tex_data`.
 
         Edit texels only through this view: a suite that reuses its compiled scene between episodes keeps the
@@ -100,5 +105,5 @@ class Scene(Protocol):
     def upload_texture(self, texture_id: int) -> None:
         """Push edited texels of `model.tex_data` to the GL context (no-op when nothing renders)."""
 
-    def end_effector_pos(self) -> np.ndarray:
+    def end_effector_pos(self) -> npt.NDArray[Any]:
         """World position of the end-effector site."""

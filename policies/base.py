@@ -10,8 +10,9 @@ from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+import numpy.typing as npt
 
-__all__ = ["Policy", "PolicyIdentity", "TaskInfo", "UnsupportedTaskError"]
+__all__ = ["Policy", "PolicyFactory", "PolicyIdentity", "TaskInfo", "UnsupportedTaskError"]
 
 
 @dataclass(frozen=True)
@@ -61,8 +62,14 @@ class Policy(Protocol):
     def needs_frame(self, step: int) -> bool:
         """Whether the observation after `step` env steps (0 = the initial one) must carry camera images."""
 
-    def act(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
+    def act(self, observation: dict[str, Any], instruction: str) -> npt.NDArray[np.floating[Any]]:
         """The next action (7,) in [-1, 1]: delta eef position, delta rotation, gripper (-1 open, +1 close)."""
 
     def close(self) -> None:
         """Release resources."""
+
+
+class PolicyFactory(Protocol):
+    """What the POLICIES registry holds: a policy class (or any callable) built from an optional checkpoint."""
+
+    def __call__(self, *, checkpoint: str | None = None, **options: Any) -> Policy: ...

@@ -51,21 +51,48 @@ def test_imports_point_one_way() -> None:
     assert not wrong, "imports against DESIGN.md's arrows:\n" + "\n".join(wrong)
 
 
-def _is_cli(module: str) -> bool:
-    return module.split(".")[-1].startswith("cli")
+CLI = "tlcbench.bench.cli"
+TOOLS = "tlcbench.bench.tools"
 
 
-def test_nothing_imports_the_cli_layer_and_no_private_names_cross_modules() -> None:
+def _room(module: str) -> str:
+    """The room of a module of bench/: the CLI, the tools, or the engine (everything else, suites included)."""
+    for room in (CLI, TOOLS):
+        if module == room or module.startswith(room + "."):
+            return room
+    return "engine"
+
+
+def _own_module(path: Path) -> str:
+    dotted = path.relative_to(ROOT).with_suffix("").as_posix().replace("/", ".")
+    return f"tlcbench.{dotted.removesuffix('.__init__')}"
+
+
+# Within bench/: the CLI may import everything, the tools the engine; the engine neither.
+ROOM_ALLOWED = {CLI: {CLI, TOOLS, "engine"}, TOOLS: {TOOLS, "engine"}, "engine": {"engine"}}
+
+
+def test_rooms_of_bench_point_inwards() -> None:
+    """Nothing imports the CLI layer, and the engine imports no tool (other packages import nothing of bench/)."""
+    wrong = []
+    for package, path in _modules():
+        own = _own_module(path)
+        if package != "tlcbench.bench":
+            continue
+        for line, module, _ in _imports(path):
+            if module.startswith("tlcbench.bench") and _room(module) not in ROOM_ALLOWED[_room(own)]:
+                wrong.append(f"{path.relative_to(ROOT)}:{line} ({_room(own)}) imports {module} ({_room(module)})")
+    assert not wrong, "imports against the rooms of bench/ (DESIGN.md):\n" + "\n".join(wrong)
+
+
+def test_no_private_names_cross_modules() -> None:
     wrong = []
     for _, path in _modules():
-        own = f"tlcbench.{path.relative_to(ROOT).with_suffix('').as_posix().replace('/', '.')}"
+        own = _own_module(path)
         for line, module, names in _imports(path):
-            where = f"{path.relative_to(ROOT)}:{line}"
-            if _is_cli(module) and not _is_cli(own):
-                wrong.append(f"{where} imports the CLI module {module}")
             private = [n for n in names if n.startswith("_") and not n.startswith("__")]
             if private and module != own:
-                wrong.append(f"{where} imports private {', '.join(private)} of {module}")
+                wrong.append(f"{path.relative_to(ROOT)}:{line} imports private {', '.join(private)} of {module}")
     assert not wrong, "\n".join(wrong)
 
 

@@ -62,6 +62,8 @@ class LiberoSuite:
         return MAX_STEPS[part]
 
     def make_env(self, part: str, task_id: int, **kwargs: Any) -> LiberoTaskEnv:
+        """The harness's env of a task: renders only the frames asked for (`request_frame`)."""
+        kwargs.setdefault("render_every_step", False)
         return LiberoTaskEnv(part, task_id, **kwargs)
 
 
@@ -88,13 +90,14 @@ class LiberoTaskEnv(gym.Env):
     S, sets init state i, runs the scene hooks (scene perturbations), then the settle steps; info["instruction"] is
     the instruction for the policy (language perturbations rewrite it). The scene is recompiled on the first reset,
     when `options["rebuild"]` asks for it, or always with `reuse_scene=False`; info["reset"] says which it was.
-    `request_frame(True)` before a step makes the observation after it carry `pixels`; otherwise no camera is
-    rendered and `pixels` is absent.
+    Every observation carries its cameras' images under `pixels`, as a Gymnasium user expects. The harness builds
+    its envs through the suite (`make_env`), which renders lazily: `request_frame(True)` before a step makes the
+    observation after it carry `pixels`; otherwise no camera is rendered and `pixels` is absent.
 
-    >>> env = LiberoTaskEnv("libero_object", 0, cameras=())
+    >>> env = LiberoTaskEnv("libero_object", 0, image_size=64)
     >>> obs, info = env.reset(seed=0, options={"init_state": 3})
-    >>> sorted(obs), info["reset"], info["instruction"]
-    (['robot_state'], 'soft', 'pick up the alphabet soup and place it in the basket')
+    >>> sorted(obs), obs["pixels"]["image"].shape, info["reset"], info["instruction"]
+    (['pixels', 'robot_state'], (64, 64, 3), 'soft', 'pick up the alphabet soup and place it in the basket')
     >>> env.close()
     """
 
@@ -113,7 +116,7 @@ class LiberoTaskEnv(gym.Env):
         reuse_scene: bool = True,
         bddl_file: str | None = None,
         load_init_states: Callable[[], np.ndarray] | None = None,
-        render_every_step: bool = False,
+        render_every_step: bool = True,
         render_mode: str | None = None,
         scene_options: Callable[[], Mapping[str, Any]] | None = None,
     ) -> None:

@@ -140,6 +140,7 @@ class LiberoPlusSuite:
             # Styles and new objects are registered in the process that builds the env.
             folder = str(assets) if variant.needs_assets and assets is not None else None
             kwargs["scene_options"] = partial(scene_options, self.base_part(part), index, folder)
+        kwargs.setdefault("render_every_step", False)  # the harness renders only the frames asked for
         return LiberoTaskEnv(self.base_part(part), base.task_id, **kwargs)
 
     def runnable(self, part: str, index: int, assets: str | None = None) -> bool:

@@ -10,9 +10,9 @@ import pytest
 from cli_helpers import TLCBENCH
 from test_plugins import _install
 
-from tlcbench.bench.conformance import check_perturbation
 from tlcbench.bench.perturbing import group_members
 from tlcbench.bench.registry import SUITES
+from tlcbench.bench.tools.conformance import check_perturbation
 
 pytestmark = pytest.mark.slow
 

@@ -10,7 +10,7 @@ from cli_helpers import run_tlcbench
 from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
-from tlcbench.bench.perf import Comparison, _steady_rate
+from tlcbench.bench.tools.perf import Comparison, _steady_rate
 
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from tlcbench.bench.perf_lerobot import LerobotEvalResult, lerobot_eval_episodes
+from tlcbench.bench.tools.perf_lerobot import LerobotEvalResult, lerobot_eval_episodes
 from tlcbench.policies.tiny import TinyEncoders, save_untrained
 
 

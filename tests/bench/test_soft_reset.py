@@ -41,7 +41,8 @@ def _episode(env: LiberoTaskEnv, seed: int, init_state: int, names: tuple[str, .
 @pytest.fixture(scope="module")
 def envs() -> Iterator[tuple[LiberoTaskEnv, LiberoTaskEnv]]:
     # libero_goal: drawers and a stove (fixtures LIBERO re-places from the global random state), textured table.
-    reused, rebuilt = LiberoTaskEnv("libero_goal", 2), LiberoTaskEnv("libero_goal", 2, reuse_scene=False)
+    reused = LiberoTaskEnv("libero_goal", 2, render_every_step=False)  # frames only where asked, as in a run
+    rebuilt = LiberoTaskEnv("libero_goal", 2, reuse_scene=False, render_every_step=False)
     yield reused, rebuilt
     reused.close()
     rebuilt.close()

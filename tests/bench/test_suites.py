@@ -16,7 +16,7 @@ NOOP = np.array([0, 0, 0, 0, 0, 0, -1.0])
 
 @pytest.fixture(scope="module")
 def camera_env() -> Iterator[LiberoTaskEnv]:
-    env = LiberoTaskEnv("libero_object", 0, image_size=128)
+    env = LiberoTaskEnv("libero_object", 0, image_size=128, render_every_step=False)  # as the harness builds it
     yield env
     env.close()
 
@@ -137,3 +137,28 @@ def test_suite_registry_covers_the_paper_suites() -> None:
     assert len(suite_tasks("libero_90")) == 90
     with pytest.raises(UnknownNameError, match="did you mean 'libero_goal'"):
         SUITES.get("libero_gaol")
+
+
+def test_a_bare_env_carries_images_every_step_and_the_suites_env_renders_lazily() -> None:
+    bare = LiberoTaskEnv("libero_spatial", 0, image_size=64)  # as a plain Gymnasium user makes it
+    harness = SUITES.get("libero_spatial").make_env("libero_spatial", 0, image_size=64)
+    try:
+        for env, renders in ((bare, True), (harness, False)):
+            obs, _ = env.reset(seed=0, options={"init_state": 0})
+            observations = [obs] + [env.step(NOOP)[0] for _ in range(2)]
+            assert [("pixels" in o) for o in observations] == [renders] * 3
+        assert bare.observation_space.contains(bare.step(NOOP)[0])
+    finally:
+        bare.close()
+        harness.close()
+
+
+def test_every_built_in_suite_meets_the_suite_contract() -> None:
+    from tlcbench.bench.suites.protocol import Suite
+
+    for name in SUITES.names():
+        suite = SUITES.get(name)
+        assert isinstance(suite, Suite), name
+        assert suite.name == name and suite.parts and suite.description
+        for part in suite.parts:
+            assert suite.tasks(part) and suite.max_steps(part) > 0

@@ -16,7 +16,7 @@ NOOP = np.array([0, 0, 0, 0, 0, 0, -1.0])
 @pytest.fixture(scope="session")
 def spatial_env() -> Iterator[LiberoTaskEnv]:
     """libero_spatial task 0 with both cameras at 96x96 (small frames keep rendering cheap)."""
-    env = LiberoTaskEnv("libero_spatial", 0, image_size=96, privileged=True)
+    env = LiberoTaskEnv("libero_spatial", 0, image_size=96, privileged=True, render_every_step=False)
     yield env
     env.close()
 

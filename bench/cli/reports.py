@@ -17,9 +17,11 @@ anything::
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal, NoReturn
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import typer
+
+from tlcbench.bench.cli.options import InitStateOption, LevelsOption, PerturbOption, SeedOption, SuiteOption, fail, warn
 
 if TYPE_CHECKING:
     from tlcbench.reports.layouts import Layout, LayoutBy
@@ -27,17 +29,16 @@ if TYPE_CHECKING:
 
 __all__ = ["register"]
 
-USAGE_ERROR = 2
 
 # -- Shared option types --
 
 RunsArgument = Annotated[
     list[Path], typer.Argument(help="Run folders (or episodes.jsonl files), one per policy.", show_default=False)
 ]
-SuiteOption = Annotated[
+SuiteFilterOption = Annotated[
     str | None, typer.Option(help="Only the episodes of this suite (e.g. libero_object).", rich_help_panel="Filter")
 ]
-GroupOption = Annotated[
+GroupFilterOption = Annotated[
     str | None,
     typer.Option(help="Only the episodes of this perturbation group ('none': unperturbed).", rich_help_panel="Filter"),
 ]
@@ -51,15 +52,6 @@ VsOption = Annotated[
 ]
 
 
-def _fail(message: str) -> NoReturn:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(USAGE_ERROR)
-
-
-def _warn(message: str) -> None:
-    typer.echo(f"warning: {message}", err=True)
-
-
 def _load(runs: list[Path], suite: str | None, group: str | None) -> tuple[list[RunRecords], list[dict[str, Any]]]:
     """The runs and their records (duplicates dropped, filters applied); exits with a message on bad input."""
     from tlcbench.reports.records import drop_duplicate_keys, load_runs
@@ -67,13 +59,13 @@ def _load(runs: list[Path], suite: str | None, group: str | None) -> tuple[list[
     try:
         loaded = load_runs(runs)
     except (FileNotFoundError, ValueError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     for run in loaded:
         for line in run.corrupt:
-            _warn(f"skipped corrupt record at {line.path}:{line.line_no}")
+            warn(f"skipped corrupt record at {line.path}:{line.line_no}")
     records, repeats = drop_duplicate_keys([r for run in loaded for r in run.records])
     if repeats:
-        _warn(f"{repeats} episode(s) appear in several runs (same key); each is counted once")
+        warn(f"{repeats} episode(s) appear in several runs (same key); each is counted once")
     for name, value, read in (
         ("suite", suite, lambda r: r.get("suite")),
         ("group", group, lambda r: (r.get("perturbation") or {}).get("group")),
@@ -82,7 +74,7 @@ def _load(runs: list[Path], suite: str | None, group: str | None) -> tuple[list[
             continue
         present = sorted({str(read(r)) for r in records})
         if value not in present:
-            _fail(f"no episodes of {name} '{value}' in these runs; valid: {', '.join(present)}")
+            fail(f"no episodes of {name} '{value}' in these runs; valid: {', '.join(present)}")
         records = [r for r in records if str(read(r)) == value]
     return loaded, records
 
@@ -93,12 +85,12 @@ def _layout(records: list[dict[str, Any]], by: LayoutBy, vs: str | None = None, 
     try:
         layout = success_layout(records, by, reference=vs, with_mean=mean)
     except LayoutError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     # A paired comparison without pairs is blank, not wrong; say why, once per policy.
     unpaired = {row.policy for row in layout.rows if row.changes is not None}
     unpaired -= {row.policy for row in layout.rows if row.changes and any(c.pairs for c in row.changes)}
     for policy in sorted(unpaired):
-        _warn(f"{policy} shares no episode variant with {vs} (same suites, tasks, seed and perturbations?)")
+        warn(f"{policy} shares no episode variant with {vs} (same suites, tasks, seed and perturbations?)")
     return layout
 
 
@@ -118,8 +110,8 @@ def table(
     ci: Annotated[bool, typer.Option("--ci", help="Add Wilson 95% intervals.")] = False,
     vs: VsOption = None,
     mean: Annotated[bool, typer.Option("--mean", help="Add the unweighted mean of the columns.")] = False,
-    suite: SuiteOption = None,
-    group: GroupOption = None,
+    suite: SuiteFilterOption = None,
+    group: GroupFilterOption = None,
     base: Annotated[
         list[Path] | None,
         typer.Option(
@@ -144,7 +136,7 @@ def table(
         from tlcbench.reports.base_pairs import base_pairs, render_base_pairs
 
         if coverage is None:
-            _fail("--base pairs official variants (libero_plus_* runs) with their base task; these runs have none")
+            fail("--base pairs official variants (libero_plus_* runs) with their base task; these runs have none")
         _, base_records = _load(base, None, None)
         typer.echo(render_base_pairs(base_pairs(records, base_records)), nl=False)
 
@@ -152,21 +144,21 @@ def table(
 def plot(
     runs: RunsArgument,
     out: Annotated[Path, typer.Option(help="Folder for the figures (PNG and SVG).", show_default=False)],
-    suite: SuiteOption = None,
+    suite: SuiteFilterOption = None,
 ) -> None:
     """Write the figures: success per suite and per perturbation group as bars, success against severity."""
     from tlcbench.reports.plots import save_figure
 
     _, records = _load(runs, suite, None)
     if out.exists() and not out.is_dir():
-        _fail(f"--out {out} is a file; the figures need a folder")
+        fail(f"--out {out} is a file; the figures need a folder")
     figures = _figures(records, {by: _layout(records, by) for by in _layouts_for(records) if by != "task"})
     try:
         for name, figure in figures.items():
             for path in save_figure(figure, out / name):
                 typer.echo(str(path))
     except OSError as exc:
-        _fail(f"cannot write the figures to {out}: {exc}")
+        fail(f"cannot write the figures to {out}: {exc}")
 
 
 def _layouts_for(records: list[dict[str, Any]]) -> list[LayoutBy]:
@@ -193,7 +185,7 @@ def report(
     runs: RunsArgument,
     out: Annotated[Path, typer.Option(help="The HTML file to write.")] = Path("report.html"),
     vs: VsOption = None,
-    suite: SuiteOption = None,
+    suite: SuiteFilterOption = None,
     title: Annotated[str, typer.Option(help="The page's title.")] = "tlcbench report",
 ) -> None:
     """Write one self-contained HTML page (tables, figures, episodes, frames, video links), readable offline."""
@@ -201,14 +193,14 @@ def report(
 
     loaded, records = _load(runs, suite, None)
     if out.is_dir():
-        _fail(f"--out {out} is a folder; give the HTML file to write, e.g. {out / 'report.html'}")
+        fail(f"--out {out} is a folder; give the HTML file to write, e.g. {out / 'report.html'}")
     layouts = {by: _layout(records, by, vs) for by in _layouts_for(records)}
     figures = _figures(records, layouts)
     inputs = ReportInputs(title=title, runs=loaded, records=records, layouts=layouts, figures=figures)
     try:
         write_report(inputs, out)
     except OSError as exc:
-        _fail(f"cannot write {out}: {exc}")
+        fail(f"cannot write {out}: {exc}")
     typer.echo(f"report: {out}")
 
 
@@ -246,17 +238,17 @@ def _maps_policies(policies: list[str], checkpoints: list[str], labels: list[str
     from tlcbench.bench.registry import POLICIES, PluginLoadError, UnknownNameError
 
     if len(policies) not in (1, len(checkpoints)):
-        _fail(f"give --policy once, or once per --checkpoint ({len(checkpoints)}), got {len(policies)}")
+        fail(f"give --policy once, or once per --checkpoint ({len(checkpoints)}), got {len(policies)}")
     if labels and len(labels) != len(checkpoints):
-        _fail(f"give --label once per --checkpoint ({len(checkpoints)}), got {len(labels)}")
+        fail(f"give --label once per --checkpoint ({len(checkpoints)}), got {len(labels)}")
     family = _tlc_dit_family()
     for name in policies:
         try:
             POLICIES.check(name)
         except (UnknownNameError, PluginLoadError) as exc:
-            _fail(str(exc))
+            fail(str(exc))
         if name not in family:
-            _fail(f"policy '{name}' keeps no local feature maps; maps takes a TLC-DiT policy: {', '.join(family)}")
+            fail(f"policy '{name}' keeps no local feature maps; maps takes a TLC-DiT policy: {', '.join(family)}")
     return policies * len(checkpoints) if len(policies) == 1 else policies
 
 
@@ -265,15 +257,15 @@ def _maps_output(out: Path, seed: int, init_state: int) -> None:
     from tlcbench.bench.suites.libero import N_INIT_STATES
 
     if out.suffix.lower() != ".png" or out.is_dir():
-        _fail(f"--out must be a .png file, got {out}")
+        fail(f"--out must be a .png file, got {out}")
     try:
         check_writable(out.parent)
     except OSError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if seed < 0:
-        _fail(f"--seed must be non-negative, got {seed}")
+        fail(f"--seed must be non-negative, got {seed}")
     if not 0 <= init_state < N_INIT_STATES:
-        _fail(f"--init-state must be in 0..{N_INIT_STATES - 1}, got {init_state}")
+        fail(f"--init-state must be in 0..{N_INIT_STATES - 1}, got {init_state}")
 
 
 def _load_tlc_dit(names: list[str], checkpoints: list[str]) -> list[Any]:
@@ -294,7 +286,7 @@ def _load_tlc_dit(names: list[str], checkpoints: list[str]) -> list[Any]:
         if message is not None:
             for adapter in adapters:
                 adapter.close()
-            _fail(message)
+            fail(message)
     return adapters
 
 
@@ -310,13 +302,13 @@ def _row_labels(adapters: list[Any]) -> list[str]:
 def maps(
     policy: MapsPolicyOption,
     checkpoint: MapsCheckpointOption,
-    suite: Annotated[str, typer.Option(help="Suite name (its first part, as for `gallery`).", show_default=False)],
-    task: Annotated[int, typer.Option(help="Task id within the suite.", show_default=False)],
+    suite: SuiteOption,
+    task: Annotated[int, typer.Option(help="Task id within the suite (its first part).", show_default=False)],
     out: Annotated[Path, typer.Option(help="The PNG to write.", show_default=False)],
-    perturb: Annotated[str, typer.Option(help="Groups or perturbations, as for `run`: a column each.")] = "none",
-    levels: Annotated[str, typer.Option(help="Level(s) of each perturbation: 3, 1-5 or 1,3,5.")] = "3",
-    init_state: Annotated[int, typer.Option(help="LIBERO init state.")] = 0,
-    seed: Annotated[int, typer.Option(help="Seed of the perturbation parameters, the scene and the policy.")] = 0,
+    perturb: PerturbOption = "none",
+    levels: LevelsOption = "3",
+    init_state: InitStateOption = 0,
+    seed: SeedOption = 0,
     label: Annotated[
         list[str] | None, typer.Option("--label", help="A row label per --checkpoint (default: the policy name).")
     ] = None,
@@ -329,17 +321,17 @@ def maps(
     """
     import numpy as np
 
-    from tlcbench.bench.cli_perturbations import resolve_task
-    from tlcbench.bench.maps import conditions_of, policy_views, render_conditions
+    from tlcbench.bench.cli.gallery import resolve_task
     from tlcbench.bench.perturbing import parse_levels, resolve_selection
     from tlcbench.bench.registry import PluginLoadError, UnknownNameError
+    from tlcbench.bench.tools.maps import conditions_of, policy_views, render_conditions
     from tlcbench.reports.feature_maps import MapCell, MapRow, feature_maps_figure
 
     _maps_output(out, seed, init_state)
     try:
         conditions = conditions_of(resolve_selection(perturb), parse_levels(levels))
     except (UnknownNameError, PluginLoadError, ValueError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     names = _maps_policies(policy, checkpoint, label or [])
     suite_entry, part, task_info = resolve_task(suite, task)
     adapters = _load_tlc_dit(names, checkpoint)
@@ -362,7 +354,7 @@ def maps(
     try:
         figure.savefig(out, dpi=120)
     except OSError as exc:
-        _fail(f"cannot write {out}: {exc}")
+        fail(f"cannot write {out}: {exc}")
     typer.echo(f"maps: {out} ({len(rows)} checkpoint(s) x {len(conditions)} condition(s))")
 
 

@@ -203,7 +203,7 @@ def harness_vs_bare_loop(setup: PerfSetup) -> Comparison:
 def lazy_vs_eager(setup: PerfSetup, policy: Any, label: str) -> Comparison:
     """Seconds per whole episode (soft reset included) of `policy`, rendering lazily vs every step."""
     env = LiberoTaskEnv(setup.suite, setup.task_id, cameras=tuple(policy.cameras), image_size=setup.image_size,
-                        max_steps=setup.max_steps)  # fmt: skip
+                        max_steps=setup.max_steps, render_every_step=False)  # fmt: skip
     specs = setup.specs(policy.identity, episodes=max(setup.repeats, 1))
     task = setup.task()
     records: dict[bool, list[dict]] = {True: [], False: []}
@@ -240,13 +240,13 @@ def lazy_vs_eager(setup: PerfSetup, policy: Any, label: str) -> Comparison:
 def tlcbench_vs_lerobot(setup: PerfSetup, name: str, checkpoint: Path) -> Comparison:
     """Episodes per hour of the same checkpoint on the same episodes: LeRobot's eval loop vs tlcbench's rollout."""
     from tlcbench.bench.executors import build_policy
-    from tlcbench.bench.perf_lerobot import lerobot_eval_episodes
+    from tlcbench.bench.tools.perf_lerobot import lerobot_eval_episodes
 
     policy = build_policy(name, str(checkpoint))
     specs = setup.specs(policy.identity)
     task = setup.task()
     env = LiberoTaskEnv(setup.suite, setup.task_id, cameras=tuple(policy.cameras), image_size=setup.image_size,
-                        max_steps=setup.max_steps)  # fmt: skip
+                        max_steps=setup.max_steps, render_every_step=False)  # fmt: skip
     steps: dict[str, list[int]] = {"tlcbench": [], "lerobot": []}
 
     def tlcbench() -> float:

@@ -1,4 +1,4 @@
-"""`tlcbench gallery`: what a policy sees under each perturbation (their cost: `tlcbench perf`, bench/cli_perf.py).
+"""`tlcbench gallery`: what a policy sees under each perturbation (their cost: `tlcbench perf`, bench/cli/perf.py).
 
 tlcbench gallery --suite libero_spatial --task 0 --perturb camera,noise --out gallery.png
 """
@@ -11,12 +11,17 @@ from typing import Annotated, Any
 
 import typer
 
+from tlcbench.bench.cli.options import (
+    ImageSizeOption,
+    InitStateOption,
+    LevelsOption,
+    PerturbOption,
+    SeedOption,
+    SuiteOption,
+    fail,
+)
+
 __all__ = ["register"]
-
-
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
 
 
 def resolve_task(suite_name: str, task: int) -> tuple[Any, str, Any]:
@@ -26,11 +31,11 @@ def resolve_task(suite_name: str, task: int) -> tuple[Any, str, Any]:
     try:
         suite = SUITES.get(suite_name)
     except UnknownNameError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     part = suite.parts[0]
     tasks = suite.tasks(part)
     if not 0 <= task < len(tasks):
-        _fail(f"task id {task} out of range for {part}: valid 0..{len(tasks) - 1}")
+        fail(f"task id {task} out of range for {part}: valid 0..{len(tasks) - 1}")
     return suite, part, tasks[task]
 
 
@@ -49,14 +54,14 @@ def _gallery_cell(env: Any, names: tuple[str, ...], level: int, seed: Any, init_
 
 
 def gallery(
-    suite: Annotated[str, typer.Option(help="Suite name.", show_default=False)],
-    task: Annotated[int, typer.Option(help="Task id within the suite.", show_default=False)],
+    suite: SuiteOption,
+    task: Annotated[int, typer.Option(help="Task id within the suite (its first part).", show_default=False)],
     out: Annotated[Path, typer.Option(help="Output PNG.", show_default=False)],
-    perturb: Annotated[str, typer.Option(help="Groups or perturbations, as for `run`.")] = "all",
-    levels: Annotated[str, typer.Option(help="Levels: 1-5, 3 or 1,3,5.")] = "1-5",
-    init_state: Annotated[int, typer.Option(help="LIBERO init state.")] = 0,
-    seed: Annotated[int, typer.Option(help="Seed of the drawn parameters.")] = 0,
-    size: Annotated[int, typer.Option(help="Image size in pixels.")] = 128,
+    perturb: PerturbOption = "all",
+    levels: LevelsOption = "1-5",
+    init_state: InitStateOption = 0,
+    seed: SeedOption = 0,
+    size: ImageSizeOption = 128,
 ) -> None:
     """A grid image: a row per perturbation, a column per level, both cameras as the policy sees them."""
     import numpy as np
@@ -70,9 +75,9 @@ def gallery(
         level_set = parse_levels(levels)
         check_writable(out.parent)
     except (UnknownNameError, PluginLoadError, ValueError, OSError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if not out.name.endswith(".png"):
-        _fail(f"--out must be a .png file, got {out}")
+        fail(f"--out must be a .png file, got {out}")
     env, task_info = _base_frame_env(suite, task, size)
     import matplotlib
 

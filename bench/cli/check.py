@@ -2,32 +2,29 @@
 
 from __future__ import annotations
 
-from typing import Annotated, NoReturn
+from typing import Annotated
 
 import typer
+
+from tlcbench.bench.cli.options import ImageSizeOption, SuiteOption, TaskOption, fail
 
 __all__ = ["register"]
 
 FAILED_EXIT = 1
 
 
-def _fail(message: str) -> NoReturn:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
-
-
 def check(
     name: Annotated[
         str, typer.Argument(help="A perturbation (see `tlcbench list perturbations`).", show_default=False)
     ],
-    suite: Annotated[str, typer.Option(help="Suite whose first part's task runs the episodes.")] = "libero_spatial",
-    task: Annotated[int, typer.Option(help="Task id within the suite.")] = 0,
-    image_size: Annotated[int, typer.Option(help="Camera image size in pixels.")] = 128,
+    suite: SuiteOption = "libero_spatial",
+    task: TaskOption = 0,
+    image_size: ImageSizeOption = 128,
 ) -> None:
     """Check a perturbation as the harness relies on it: deterministic JSON-able draws, replayable parameters,
     edits undone before the next episode, an effect of its kind only, severity growing with the level."""
-    from tlcbench.bench.conformance import check_perturbation
     from tlcbench.bench.registry import PERTURBATIONS, SUITES, PluginLoadError, UnknownNameError
+    from tlcbench.bench.tools.conformance import check_perturbation
 
     try:
         PERTURBATIONS.check(name)
@@ -35,11 +32,11 @@ def check(
         cls = PERTURBATIONS.get(name)
         tasks = SUITES.get(suite).tasks(SUITES.get(suite).parts[0])
     except (UnknownNameError, PluginLoadError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     if not getattr(cls, "selectable", True):
-        _fail(f"'{name}' takes the fixed parameters of an official variant; check the libero_plus_* suites instead")
+        fail(f"'{name}' takes the fixed parameters of an official variant; check the libero_plus_* suites instead")
     if not 0 <= task < len(tasks):
-        _fail(f"--task must be in 0..{len(tasks) - 1} for {suite}, got {task}")
+        fail(f"--task must be in 0..{len(tasks) - 1} for {suite}, got {task}")
     results = check_perturbation(name, suite, task, image_size=image_size)
     for result in results:
         typer.echo(f"{'PASS' if result.passed else 'FAIL'}  {result.check}: {result.detail}")

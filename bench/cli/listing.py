@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Annotated, NoReturn
+from typing import Annotated
 
 import typer
+
+from tlcbench.bench.cli.options import fail
 
 __all__ = ["register"]
 
 LIST_KINDS = ["suites", "policies", "perturbations", "variants"]
-
-
-def _fail(message: str) -> NoReturn:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
 
 
 def _first_line(text: str | None) -> str:
@@ -34,7 +31,7 @@ def list_(
     from tlcbench.bench.registry import POLICIES, SUITES, UnknownNameError
 
     if kind not in LIST_KINDS:
-        _fail(str(UnknownNameError("kind", kind, LIST_KINDS)))
+        fail(str(UnknownNameError("kind", kind, LIST_KINDS)))
     if kind == "variants":
         _list_variants(suite, category)
         return
@@ -64,7 +61,7 @@ def _list_perturbations() -> None:
     try:
         members = group_members()
     except Exception as exc:  # a plugin that fails to import names itself
-        _fail(str(exc))
+        fail(str(exc))
     rows = [("group", "name", "levels", "description")]
     for group, names in members.items():
         for name in names:
@@ -87,9 +84,9 @@ def _list_variants(suite_name: str | None, category: str | None) -> None:
 
     official = [n for n in SUITES.names() if getattr(SUITES.get(n), "official", False)]
     if suite_name is None:
-        _fail(f"`list variants` needs --suite, one of: {', '.join(official)}")
+        fail(f"`list variants` needs --suite, one of: {', '.join(official)}")
     if suite_name not in official:
-        _fail(str(UnknownNameError("official-variant suite", suite_name, official)))
+        fail(str(UnknownNameError("official-variant suite", suite_name, official)))
     try:
         categories = check_categories(category) if category is not None else None
         suite = SUITES.get(suite_name)
@@ -100,7 +97,7 @@ def _list_variants(suite_name: str | None, category: str | None) -> None:
                     runs = "no: needs assets" if v.needs_assets else "yes"
                     rows.append((part, str(v.index), v.name, v.category, json.dumps(v.params), runs))
     except (UnknownNameError, ValueError, LiberoPlusDataError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     for row in rows:
         typer.echo("\t".join(row))
     runnable = sum(r[5] == "yes" for r in rows[1:])

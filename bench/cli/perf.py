@@ -20,6 +20,8 @@ from typing import Annotated, Any
 
 import typer
 
+from tlcbench.bench.cli.options import CheckpointOption, ImageSizeOption, SuiteOption, TaskOption, fail
+
 __all__ = ["register"]
 
 SECTIONS = ("observation", "harness", "lazy", "lerobot", "workers")
@@ -30,16 +32,11 @@ PAPER_CHUNKING = {"n_obs_steps": 2, "horizon": 16, "n_action_steps": 8}
 SMOLVLA_CHUNKING = {"chunk_size": 50, "n_action_steps": 50}
 
 
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
-
-
 def _parse_sections(only: str) -> list[str]:
     chosen = [s.strip() for s in only.split(",") if s.strip()] if only != "all" else list(SECTIONS)
     unknown = [s for s in chosen if s not in SECTIONS]
     if unknown or not chosen:
-        _fail(f"unknown --only section(s) {', '.join(unknown) or '(none)'}; valid: all or {', '.join(SECTIONS)}")
+        fail(f"unknown --only section(s) {', '.join(unknown) or '(none)'}; valid: all or {', '.join(SECTIONS)}")
     return chosen
 
 
@@ -70,7 +67,7 @@ def _notes(notes: dict[str, Any]) -> str:
 def _observation_table(console: Any, frames: int, size: int) -> None:
     from rich.table import Table
 
-    from tlcbench.bench.perf import observation_costs
+    from tlcbench.bench.tools.perf import observation_costs
 
     costs = list(observation_costs(frames, size))
     table = Table(title=f"observation perturbations: median ms per {size}x{size} frame over {frames} frames")
@@ -110,52 +107,52 @@ def _build_policies(root: Path, size: int, real_size: bool) -> dict[str, tuple[s
 
 
 def perf(
-    suite: Annotated[str, typer.Option(help="Suite (its first part is used).")] = "libero_object",
-    task: Annotated[int, typer.Option(help="Task id within the suite.")] = 0,
+    suite: SuiteOption = "libero_object",
+    task: TaskOption = 0,
     episodes: Annotated[int, typer.Option(help="Episodes per side of the lerobot_eval comparison.")] = 2,
     max_steps: Annotated[int, typer.Option(help="Steps per episode (untrained policies never finish early).")] = 64,
     repeats: Annotated[int, typer.Option(help="Alternating repeats of every comparison (medians over them).")] = 3,
     policy: Annotated[str, typer.Option(help="'tiny' (offline toy policies) or a registry name with --checkpoint.")] = (
         "tiny"
     ),
-    checkpoint: Annotated[str | None, typer.Option(help="Checkpoint of --policy (a pretrained_model folder).")] = None,
+    checkpoint: CheckpointOption = None,
     only: Annotated[str, typer.Option(help=f"Sections: all or some of {', '.join(SECTIONS)}.")] = "all",
     real_size: Annotated[
         bool, typer.Option(help="Time Multitask DiT at its real size (random weights) instead of the tiny policies.")
     ] = False,
     frames: Annotated[int, typer.Option(help="Frames timed per observation perturbation and level.")] = 50,
-    size: Annotated[int, typer.Option(help="Image size in pixels (rendered frames and policy inputs).")] = 224,
+    size: ImageSizeOption = 224,
     seed: Annotated[int, typer.Option(help="Seed of the actions and episodes.")] = 0,
 ) -> None:
     """Measure harness overhead, lazy rendering, lerobot_eval, worker scaling, memory and perturbation costs."""
     from rich.console import Console
 
-    from tlcbench.bench import perf as measure
     from tlcbench.bench.registry import POLICIES, SUITES, UnknownNameError
+    from tlcbench.bench.tools import perf as measure
     from tlcbench.policies.lerobot_checkpoint import quiet_loading
 
     sections = _parse_sections(only)
     for name, value, low in (("episodes", episodes, 1), ("max-steps", max_steps, 1), ("repeats", repeats, 1),
                              ("frames", frames, 1), ("size", size, 16)):  # fmt: skip
         if value < low:
-            _fail(f"--{name} must be at least {low}, got {value}")
+            fail(f"--{name} must be at least {low}, got {value}")
     if size % 16:
-        _fail(f"--size must be a multiple of 16 (the tiny encoders' patch size), got {size}")
+        fail(f"--size must be a multiple of 16 (the tiny encoders' patch size), got {size}")
     try:
         part = SUITES.get(suite).parts[0]
         if policy != "tiny":
             POLICIES.get(policy)
     except UnknownNameError as exc:
-        _fail(str(exc) + ("" if policy == "tiny" else " (or 'tiny')"))
+        fail(str(exc) + ("" if policy == "tiny" else " (or 'tiny')"))
     n_tasks = len(SUITES.get(suite).tasks(part))
     if not 0 <= task < n_tasks:
-        _fail(f"task id {task} out of range for {part}: valid 0..{n_tasks - 1}")
+        fail(f"task id {task} out of range for {part}: valid 0..{n_tasks - 1}")
     if (policy == "tiny") != (checkpoint is None):
-        _fail("--checkpoint goes with --policy <name>; without both, the offline 'tiny' policies are used")
+        fail("--checkpoint goes with --policy <name>; without both, the offline 'tiny' policies are used")
     if checkpoint is not None and not Path(checkpoint).is_dir():
-        _fail(f"--checkpoint {checkpoint} is not a folder")
+        fail(f"--checkpoint {checkpoint} is not a folder")
     if real_size and checkpoint is not None:
-        _fail("--real-size builds its own policy: leave out --checkpoint")
+        fail("--real-size builds its own policy: leave out --checkpoint")
 
     console = Console(width=140)  # one line per note, also when piped to a file
     setup = measure.PerfSetup(part, task, episodes, max_steps, repeats, size, seed)
@@ -182,8 +179,8 @@ def perf(
 def _run_policy_sections(
     console: Any, setup: Any, sections: list[str], policies: dict[str, tuple[str, Path]], results: dict
 ) -> None:
-    from tlcbench.bench import perf as measure
     from tlcbench.bench.executors import build_policy
+    from tlcbench.bench.tools import perf as measure
 
     # The comparisons that rest on the paper's chunking: the first policy (tiny Multitask DiT, or the user's).
     paper_label, (paper_name, paper_checkpoint) = next(iter(policies.items()))

@@ -1,0 +1,78 @@
+"""What every command of the `tlcbench` CLI shares: the one-line error exit and the options several commands take.
+
+An option that means the same thing in two commands is declared once here, so its name, type and help text agree
+everywhere; a command gives only its own default::
+
+    def gallery(suite: SuiteOption, task: TaskOption, levels: LevelsOption = "1-5") -> None: ...
+
+Nothing heavy is imported here: `tlcbench --help` builds every command's options.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, NoReturn
+
+import typer
+
+__all__ = [
+    "USAGE_ERROR",
+    "CheckpointOption",
+    "EpisodesOption",
+    "ImageSizeOption",
+    "InitStateOption",
+    "LevelsOption",
+    "MaxStepsOption",
+    "PerturbOption",
+    "PolicyOption",
+    "SeedOption",
+    "SuiteOption",
+    "TaskOption",
+    "TasksOption",
+    "fail",
+    "parse_task_ids",
+    "warn",
+]
+
+USAGE_ERROR = 2  # bad input: nothing was written
+
+
+def fail(message: str) -> NoReturn:
+    """End the command with `error: message` on stderr and exit code 2."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(USAGE_ERROR)
+
+
+def warn(message: str) -> None:
+    typer.echo(f"warning: {message}", err=True)
+
+
+def parse_task_ids(text: str) -> tuple[int, ...]:
+    """`--tasks 0,3,5` as ids; exits with one line on anything else."""
+    try:
+        return tuple(int(part) for part in text.split(","))
+    except ValueError:
+        fail(f"--tasks takes comma-separated task ids such as 0,3,5, got '{text}'")
+
+
+PolicyOption = Annotated[str, typer.Option(help="Policy name (see `tlcbench list policies`).", show_default=False)]
+SuiteOption = Annotated[str, typer.Option(help="Suite name (see `tlcbench list suites`).", show_default=False)]
+CheckpointOption = Annotated[
+    str | None, typer.Option(help="Checkpoint folder or hub id, for policies that load weights.")
+]
+TasksOption = Annotated[str | None, typer.Option(help="Comma-separated task ids, e.g. 0,3,5 (default: all tasks).")]
+TaskOption = Annotated[int, typer.Option(help="Task id within the suite (its first part).")]
+EpisodesOption = Annotated[int, typer.Option(help="Episodes per task (init states 0..N-1), 1..50.")]
+SeedOption = Annotated[int, typer.Option(help="Run seed; every episode's and perturbation's seeds derive from it.")]
+MaxStepsOption = Annotated[
+    int | None, typer.Option(help="Step limit per episode (default: the suite's own).", rich_help_panel="Execution")
+]
+InitStateOption = Annotated[int, typer.Option(help="LIBERO init state.")]
+ImageSizeOption = Annotated[int, typer.Option(help="Rendered camera image side in pixels.")]
+PerturbOption = Annotated[
+    str,
+    typer.Option(
+        help="Groups or perturbations: camera,light | camera+light (composed) | all | none.",
+        rich_help_panel="Perturbations",
+    ),
+]
+LevelsOption = Annotated[str, typer.Option(help="Severity levels: 1-5, 3 or 1,3,5.", rich_help_panel="Perturbations")]

@@ -1,0 +1,241 @@
+"""The one run planner of the CLI: `tlcbench run` and `tlcbench record` turn their options into a `RunPlan` here.
+
+Every input is checked, cheapest first, before anything is written: ranges, task ids, perturbations, suite and policy
+names, the output folder, the official-variant options, the run spec, then the policy is built and asked whether it
+can run every selected task. Any problem ends the command with one line (`options.fail`)::
+
+    plan = plan_run(RunRequest("scripted", None, "libero_object", tasks="0,1", episodes=2), Path("runs/x"))
+    plan.episodes  # the ordered EpisodeSpecs, keys included
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from tlcbench.bench.cli.options import fail, parse_task_ids
+
+if TYPE_CHECKING:
+    from tlcbench.bench.episodes import EpisodeSpec, RunSpec
+    from tlcbench.policies.base import Policy
+
+__all__ = ["OfficialOptions", "RunPlan", "RunRequest", "build_policy_or_fail", "check_ranges", "plan_run"]
+
+
+@dataclass
+class OfficialOptions:
+    """The selectors and protocol options of official-variant suites (LIBERO-plus), as given."""
+
+    category: str | None = None
+    sample: int | None = None
+    robot_init: str | None = None
+    prompt: str | None = None
+    assets: Path | None = None  # also from $TLCBENCH_LIBEROPLUS_ASSETS, so ignored on other suites
+
+
+@dataclass
+class RunRequest:
+    """What a command was asked to run, as given on the command line."""
+
+    policy: str
+    checkpoint: str | None
+    suite: str
+    tasks: str | None = None
+    episodes: int = 5
+    seed: int = 0
+    max_steps: int | None = None
+    workers: int = 1
+    image_size: int = 224
+    perturb: str = "none"
+    levels: str = "1-5"
+    variants: int = 1
+    grid: str | None = None
+    official: OfficialOptions = field(default_factory=OfficialOptions)
+
+
+@dataclass
+class RunPlan:
+    """A validated run: everything needed to start writing."""
+
+    spec: RunSpec
+    suite: Any
+    policy: Policy
+    episodes: list[EpisodeSpec]
+    out: Path
+    note: str | None = None  # said before the run starts (official variants: coverage, what was left out)
+
+
+def check_ranges(episodes: int, max_steps: int | None, workers: int, seed: int) -> None:
+    from tlcbench.bench.episodes import MAX_EPISODES
+
+    if not 1 <= episodes <= MAX_EPISODES:
+        fail(f"--episodes must be in 1..{MAX_EPISODES} (one per LIBERO init state), got {episodes}")
+    if max_steps is not None and max_steps < 1:
+        fail(f"--max-steps must be at least 1, got {max_steps}")
+    if workers < 1:
+        fail(f"--workers must be at least 1, got {workers}")
+    if seed < 0:
+        fail(f"--seed must be non-negative, got {seed}")
+
+
+def build_policy_or_fail(name: str, checkpoint: str | None) -> Policy:
+    """The registered policy built from `checkpoint`; a policy that cannot be built says so in one line."""
+    from tlcbench.bench.executors import build_policy
+    from tlcbench.bench.registry import PluginLoadError, UnknownNameError
+
+    try:
+        return build_policy(name, checkpoint)
+    except (UnknownNameError, PluginLoadError, ValueError) as exc:
+        fail(str(exc))
+    except Exception as exc:  # e.g. a checkpoint of another architecture: one line, not a traceback
+        fail(f"cannot build policy '{name}': {type(exc).__name__}: {exc}")
+
+
+def plan_run(request: RunRequest, out: Path, *, new_folder: bool = False) -> RunPlan:
+    """Check every input of `request`, cheapest first; nothing is written here.
+
+    `new_folder`: `out` must not exist yet (a dataset is written to a new folder); otherwise it must be writable and
+    may hold a run to resume.
+    """
+    from tlcbench.bench.episodes import RunSpec
+    from tlcbench.bench.registry import POLICIES, SUITES, PluginLoadError, UnknownNameError
+    from tlcbench.bench.store import check_writable
+    from tlcbench.policies.base import UnsupportedTaskError
+
+    r = request
+    check_ranges(r.episodes, r.max_steps, r.workers, r.seed)
+    if r.image_size < 16:
+        fail(f"--image-size must be at least 16, got {r.image_size}")
+    task_ids = parse_task_ids(r.tasks) if r.tasks is not None else None
+    choices, level_set = _plan_perturbations(r.perturb, r.levels, r.variants, r.grid)
+    if new_folder and out.exists():
+        fail(f"--out {out} already exists; a dataset is written to a new folder")
+    try:
+        SUITES.check(r.suite)
+        POLICIES.check(r.policy)
+        check_writable(out)
+        suite = SUITES.get(r.suite)
+    except (UnknownNameError, PluginLoadError, OSError) as exc:
+        fail(str(exc))
+    official_fields = _check_official(suite, r.official, r.perturb, r.grid)
+    try:
+        spec = RunSpec(
+            policy=r.policy,
+            checkpoint=r.checkpoint,
+            suite=r.suite,
+            tasks=None if task_ids is None else {part: task_ids for part in suite.parts},
+            episodes=r.episodes,
+            seed=r.seed,
+            max_steps=r.max_steps,
+            image_size=r.image_size,
+            perturbations=choices,
+            levels=level_set,
+            variants=r.variants,
+            grid=r.grid,
+            **official_fields,
+        )
+        selected = spec.selected_tasks(suite)
+        note = None
+        if getattr(suite, "official", False):
+            selected, note = _official_selection(spec, suite)
+    except ValueError as exc:
+        fail(str(exc))
+    policy = build_policy_or_fail(r.policy, r.checkpoint)
+    try:
+        for task in selected:
+            policy.check_task(task)
+    except UnsupportedTaskError as exc:
+        supported = _supported_task_ids(policy, suite.tasks(task.suite))
+        policy.close()
+        fail(
+            f"policy '{r.policy}' cannot run {task.suite} task {task.task_id} ({task.name}): {exc}; "
+            f"tasks of {task.suite} it supports: {', '.join(map(str, supported)) or 'none'}"
+        )
+    return RunPlan(spec, suite, policy, spec.expand(suite, policy.identity), out, note)
+
+
+def _check_official(suite: Any, options: OfficialOptions, perturb: str, grid: str | None) -> dict[str, Any]:
+    """RunSpec fields of an official-variant suite; refuses its options on other suites."""
+    from tlcbench.bench.registry import UnknownNameError
+
+    given = [f"--{k.replace('_', '-')}" for k, v in vars(options).items() if v is not None and k != "assets"]
+    if not getattr(suite, "official", False):
+        if given:
+            fail(f"{', '.join(given)} only apply to the official-variant suites (libero_plus_*)")
+        return {}
+    if perturb != "none" or grid is not None:
+        fail(f"suite '{suite.name}' runs LIBERO-plus's own variants: leave out --perturb and --grid")
+    from tlcbench.bench.official import check_categories
+    from tlcbench.bench.suites.libero_plus import PROMPTS
+    from tlcbench.perturbations.liberoplus import ROBOT_INIT_MODES
+
+    robot_init, prompt = options.robot_init or "official", options.prompt or "clean"
+    if robot_init not in ROBOT_INIT_MODES:
+        fail(str(UnknownNameError("--robot-init mode", robot_init, list(ROBOT_INIT_MODES))))
+    if prompt not in PROMPTS:
+        fail(str(UnknownNameError("--prompt mode", prompt, list(PROMPTS))))
+    if options.sample is not None and options.sample < 1:
+        fail(f"--sample must be at least 1, got {options.sample}")
+    try:
+        categories = check_categories(options.category) if options.category is not None else None
+    except (UnknownNameError, ValueError) as exc:
+        fail(str(exc))
+    assets = None
+    if options.assets is not None:
+        if not options.assets.is_dir():
+            fail(f"--liberoplus-assets {options.assets} is not a folder (an unzipped copy of LIBERO-plus's assets)")
+        assets = str(options.assets.resolve())
+    return {
+        "categories": categories,
+        "sample": options.sample,
+        "robot_init": robot_init,
+        "prompt": prompt,
+        "assets": assets,
+    }
+
+
+def _official_selection(spec: RunSpec, suite: Any) -> tuple[list[Any], str]:
+    """The variant tasks a run selects, and the line that says its coverage and what was left out."""
+    from tlcbench.bench.official import select_variants
+
+    if spec.episodes != 1:
+        raise ValueError(f"official variants run one episode each (init state 0), got --episodes {spec.episodes}")
+    selection = select_variants(spec, suite)
+    tasks = [suite.tasks(part)[v.index] for part, v in selection.variants]
+    note = f"{selection.coverage()} of {suite.name}"
+    if selection.left_out:
+        note += "; left out: " + "; ".join(f"{n:,} ({why})" for why, n in selection.left_out.items())
+    return tasks, note
+
+
+def _plan_perturbations(
+    perturb: str, levels: str, variants: int, grid: str | None
+) -> tuple[tuple[tuple[str, ...], ...], tuple[int, ...]]:
+    from tlcbench.bench.perturbing import GRIDS, parse_levels, resolve_selection
+    from tlcbench.bench.registry import PluginLoadError, UnknownNameError
+
+    if variants < 1:
+        fail(f"--variants must be at least 1, got {variants}")
+    if grid is not None:
+        if grid not in GRIDS:
+            fail(str(UnknownNameError("grid", grid, list(GRIDS))))
+        if perturb != "none":
+            fail("--grid chooses the perturbations itself: leave out --perturb")
+    try:
+        return resolve_selection(perturb), parse_levels(levels)
+    except (UnknownNameError, PluginLoadError, ValueError) as exc:
+        fail(str(exc))
+
+
+def _supported_task_ids(policy: Policy, tasks: Any) -> list[int]:
+    from tlcbench.policies.base import UnsupportedTaskError
+
+    supported = []
+    for task in tasks:
+        try:
+            policy.check_task(task)
+        except UnsupportedTaskError:
+            continue
+        supported.append(task.task_id)
+    return supported

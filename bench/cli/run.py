@@ -1,0 +1,314 @@
+"""`tlcbench run`: plan a run (`planning`), then drive its episodes into the run folder and print its table.
+
+Re-running the same command resumes: finished episodes (by key) are skipped. The execution options (workers,
+executor, retries, timeouts) are not part of the run's identity, so a run can resume under others.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+
+from tlcbench.bench.cli.options import (
+    CheckpointOption,
+    LevelsOption,
+    MaxStepsOption,
+    PerturbOption,
+    PolicyOption,
+    SeedOption,
+    TasksOption,
+    fail,
+)
+from tlcbench.bench.cli.planning import OfficialOptions, RunPlan, RunRequest, plan_run
+
+if TYPE_CHECKING:
+    from tlcbench.bench.cli.execution import ExecutionOptions
+
+__all__ = ["register", "run"]
+
+
+# -- run: execution --
+
+
+def _stored_records(out: Path, keys: set[str]) -> list[dict[str, Any]]:
+    from tlcbench.reports.records import load_records
+
+    try:
+        records, _ = load_records([out])
+    except (FileNotFoundError, ValueError):  # a new run: nothing stored yet
+        return []
+    return [r for r in records if r.get("key") in keys]
+
+
+class _RunProgress:
+    """A progress bar with ETA and the running success rate (finished "ok" episodes, resumed ones included)."""
+
+    def __init__(self, console: Any, label: str, total: int, stored: list[dict[str, Any]]) -> None:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        from tlcbench.reports.record_format import Tally
+
+        self.tally = Tally()
+        for record in stored:
+            self.tally.add(record)
+        self.bar = Progress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("success {task.fields[rate]}"),
+            TimeElapsedColumn(),
+            TextColumn("eta"),
+            TimeRemainingColumn(),
+            console=console,
+        )
+        self.task = self.bar.add_task(label, total=total, rate=self._rate())
+
+    def _rate(self) -> str:
+        rate = self.tally.rate  # errors are no outcome: never in the rate
+        return f"{rate:.0%} of {self.tally.n}" if rate is not None else "-"
+
+    def add(self, record: dict[str, Any]) -> None:
+        self.tally.add(record)
+        self.bar.update(self.task, advance=1, rate=self._rate())
+
+
+def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
+    import uuid
+
+    from rich.console import Console
+
+    from tlcbench.bench.cli.execution import make_executor
+    from tlcbench.bench.driver import (
+        INTERRUPTED_EXIT,
+        TOO_MANY_ERRORS_EXIT,
+        DriveOutcome,
+        build_manifest,
+        drive,
+        resume_command,
+    )
+    from tlcbench.bench.store import EPISODES_FILE, ResultStore, SpecMismatchError
+
+    run_id = uuid.uuid4().hex
+    store = ResultStore(plan.out)
+    try:
+        done = store.open(build_manifest(plan.spec, plan.policy.identity, run_id, sys.argv[1:]))
+    except (SpecMismatchError, ValueError, RuntimeError) as exc:
+        plan.policy.close()
+        fail(str(exc))
+    outcome = DriveOutcome()
+    with store:
+        todo = [e for e in plan.episodes if e.key not in done]
+        err = Console(stderr=True)
+        if plan.note:
+            err.print(plan.note, highlight=False)
+        err.print(
+            f"run {run_id[:8]}: {len(plan.episodes)} episodes, {len(plan.episodes) - len(todo)} already finished, "
+            f"{len(todo)} to run -> {plan.out}"
+        )
+        if todo:
+            stored = _stored_records(plan.out, {e.key for e in plan.episodes})
+            progress = _RunProgress(err, plan.spec.suite, len(todo), stored)
+            with progress.bar:
+                executor = make_executor(options, plan.spec, plan.policy, plan.suite)
+                outcome = drive(store, executor, todo, run_id, progress.add, max_errors=options.max_errors)
+            # The summary of this invocation: errors are no outcome, so never counted as failures.
+            err.print(f"ran {outcome.records} episodes, {outcome.errors} errors")
+        else:
+            plan.policy.close()
+    if outcome.too_many_errors:
+        typer.echo(
+            f"error: stopped: {outcome.errors} error records, more than --max-errors {options.max_errors}; "
+            f"finished episodes are kept in {plan.out}; resume with: {resume_command()}",
+            err=True,
+        )
+        raise typer.Exit(TOO_MANY_ERRORS_EXIT)
+    if outcome.interrupted:
+        # Plain echo: a console would wrap the command line, and a wrapped command cannot be pasted back.
+        typer.echo(f"interrupted: finished episodes are kept in {plan.out}; resume with:", err=True)
+        typer.echo(f"  {resume_command()}", err=True)
+        raise typer.Exit(INTERRUPTED_EXIT)
+    _print_run_table(plan.out)
+    typer.echo(f"results: {plan.out / EPISODES_FILE}")
+
+
+def _print_run_table(out: Path) -> None:
+    from rich.console import Console
+
+    from tlcbench.reports.records import load_records
+    from tlcbench.reports.tables import render_rich, success_table
+
+    try:
+        records, _ = load_records([out])
+    except ValueError:  # no record at all (nothing was selected): no table to show
+        return
+    from tlcbench.reports.coverage import coverage_line
+
+    coverage = coverage_line(records)
+    if coverage is not None:  # thousands of variants: the table by category, as LIBERO-plus reports them
+        from tlcbench.reports.layouts import success_layout
+        from tlcbench.reports.render import render_layout
+
+        typer.echo(render_layout(success_layout(records, "category"), "md", ci=False), nl=False)
+        typer.echo(coverage)
+        return
+    # Piped to a file or a log, rich would cut task names to 80 columns; a log has room for them.
+    console = Console() if sys.stdout.isatty() else Console(width=250)
+    console.print(render_rich(success_table(records, by="task")))
+
+
+# -- Commands --
+
+
+def run(
+    policy: PolicyOption,
+    suite: Annotated[
+        str | None, typer.Option(help="Suite name (see `tlcbench list suites`); a --grid brings its own.")
+    ] = None,
+    checkpoint: CheckpointOption = None,
+    tasks: TasksOption = None,
+    episodes: Annotated[
+        int | None, typer.Option(help="Episodes per task and perturbation (init states 0..N-1), 1..50 [default: 5].")
+    ] = None,
+    seed: SeedOption = 0,
+    max_steps: MaxStepsOption = None,
+    workers: Annotated[
+        int,
+        typer.Option(
+            help="Worker processes or Ray actors (local 1: run in this process).", rich_help_panel="Execution"
+        ),
+    ] = 1,
+    executor: Annotated[
+        str, typer.Option(help="Where episodes run: local (this machine) or ray.", rich_help_panel="Execution")
+    ] = "local",
+    address: Annotated[
+        str | None,
+        typer.Option(
+            help="Ray cluster to join: auto or HOST:PORT (default: start a local Ray).", rich_help_panel="Execution"
+        ),
+    ] = None,
+    gpus_per_worker: Annotated[
+        float, typer.Option(help="GPUs per Ray actor (fractions share a GPU).", rich_help_panel="Execution")
+    ] = 0.0,
+    retries: Annotated[
+        int,
+        typer.Option(
+            help="Reruns of an episode after an infrastructure error (never after a task failure or a policy error).",
+            rich_help_panel="Faults",
+        ),
+    ] = 1,
+    max_errors: Annotated[
+        int | None,
+        typer.Option(
+            help="Stop the run (resumable) once more error records than this are written.", rich_help_panel="Faults"
+        ),
+    ] = None,
+    episode_timeout: Annotated[
+        float | None,
+        typer.Option(help="Seconds an episode may take before it ends as an error.", rich_help_panel="Faults"),
+    ] = None,
+    videos: Annotated[
+        bool,
+        typer.Option(
+            help="Film every episode: videos/<key>.mp4 and frames/<key>.png (renders every step: slower).",
+            rich_help_panel="Execution",
+        ),
+    ] = False,
+    out: Annotated[
+        Path | None,
+        typer.Option(help="Run folder (default: runs/<policy>-<suite>-seed<S>).", rich_help_panel="Execution"),
+    ] = None,
+    perturb: PerturbOption = "none",
+    levels: LevelsOption = "1-5",
+    variants: Annotated[
+        int, typer.Option(help="Draws per perturbation and level.", rich_help_panel="Perturbations")
+    ] = 1,
+    grid: Annotated[
+        str | None,
+        typer.Option(
+            help="A named grid instead of --perturb: 'plus' (LIBERO-plus-sized, ~10,000 episodes).",
+            rich_help_panel="Perturbations",
+        ),
+    ] = None,
+    category: Annotated[
+        str | None,
+        typer.Option(
+            help="libero_plus_* suites: variants of these categories only (camera,robot,language,light,background,"
+            "noise,layout).",
+            rich_help_panel="LIBERO-plus variants",
+        ),
+    ] = None,
+    sample: Annotated[
+        int | None,
+        typer.Option(
+            help="libero_plus_* suites: a deterministic sample of N variants, stratified by suite and category.",
+            rich_help_panel="LIBERO-plus variants",
+        ),
+    ] = None,
+    robot_init: Annotated[
+        str | None,
+        typer.Option(
+            help="libero_plus_* suites: official (as LIBERO-plus's eval: only the controller keeps the pose) or "
+            "held (the pose really holds) [default: official].",
+            rich_help_panel="LIBERO-plus variants",
+        ),
+    ] = None,
+    prompt: Annotated[
+        str | None,
+        typer.Option(
+            help="libero_plus_* suites: clean (the base instruction; language variants their rewrite) or leaky "
+            "(LIBERO-plus's file-name instruction) [default: clean].",
+            rich_help_panel="LIBERO-plus variants",
+        ),
+    ] = None,
+    liberoplus_assets: Annotated[
+        Path | None,
+        typer.Option(
+            envvar="TLCBENCH_LIBEROPLUS_ASSETS",
+            help="libero_plus_* suites: an unzipped copy of LIBERO-plus's assets; enables the light, background "
+            "and added-object variants.",
+            rich_help_panel="LIBERO-plus variants",
+        ),
+    ] = None,
+) -> None:
+    """Run a policy on a suite; re-running the same command resumes where it stopped.
+
+    On a libero_plus_* suite a task is an official LIBERO-plus variant: --tasks takes indices of the official list.
+    """
+    if grid is not None:
+        from tlcbench.bench.perturbing import GRIDS
+
+        preset = GRIDS[grid]() if grid in GRIDS else {}
+        suite = suite or preset.get("suite")
+        episodes = episodes or preset.get("episodes")
+    if suite is None:
+        fail("missing option --suite (see `tlcbench list suites`)")
+    episodes = episodes if episodes is not None else (1 if suite.startswith("libero_plus") else 5)
+    out = out if out is not None else Path("runs") / f"{policy}-{suite}-seed{seed}"
+    from tlcbench.bench.cli.execution import ExecutionOptions, execution_problem
+
+    options = ExecutionOptions(
+        workers, executor, address, gpus_per_worker, retries, max_errors, episode_timeout, videos=videos
+    )
+    if (problem := execution_problem(options)) is not None:
+        fail(problem)
+    official = OfficialOptions(category, sample, robot_init, prompt, liberoplus_assets)
+    request = RunRequest(
+        policy, checkpoint, suite, tasks, episodes, seed, max_steps, workers,
+        perturb=perturb, levels=levels, variants=variants, grid=grid, official=official,
+    )  # fmt: skip
+    plan = plan_run(request, out)
+    _execute(plan, options)
+
+
+def register(app: typer.Typer) -> None:
+    app.command(no_args_is_help=True)(run)
