@@ -157,7 +157,7 @@ class RunSpec:
     categories: tuple[str, ...] | None = None  # only variants of these categories
     sample: int | None = None  # a stratified sample of this many variants
     robot_init: str | None = None  # official | held
-    prompt: str | None = None  # clean | leaky
+    prompt: str | None = None  # LIBERO-plus: clean | leaky; LIBERO-PRO: clean | filename
     assets: str | None = None  # a user's unzipped LIBERO-plus assets folder (--liberoplus-assets)
 
     def __post_init__(self) -> None:
@@ -252,6 +252,11 @@ class RunSpec:
 
             episodes: list[EpisodeSpec] = expand_official(self, suite, policy)
             return episodes
+        if hasattr(suite, "episode_perturbation"):  # a benchmark's suite with a fixed perturbation (LIBERO-PRO)
+            from tlcbench.bench.official import expand_protocol
+
+            protocol: list[EpisodeSpec] = expand_protocol(self, suite, policy)
+            return protocol
         cells = self.perturbation_cells()
         return [
             EpisodeSpec(

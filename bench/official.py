@@ -1,4 +1,5 @@
-"""Runs over official benchmark variants (LIBERO-plus): which variants a run selects, and its episodes.
+"""Runs over official benchmarks: LIBERO-plus's variants (which a run selects, and its episodes) and LIBERO-PRO's
+suites (whose every episode meets its suite's fixed perturbation, `expand_protocol`).
 
 `--tasks` picks variants by their index in the official list, `--category` by the group their name belongs to,
 `--sample N` a stratified sample; variants that cannot run here (they need LIBERO-plus's assets zip) are left out
@@ -22,7 +23,7 @@ from tlcbench.bench.suites.libero_plus_assets import check_assets
 from tlcbench.bench.suites.libero_plus_variants import CATEGORIES, Variant
 from tlcbench.policies.base import PolicyIdentity
 
-__all__ = ["Selection", "check_categories", "expand_official", "select_variants"]
+__all__ = ["Selection", "check_categories", "expand_official", "expand_protocol", "select_variants"]
 
 
 @dataclass
@@ -37,14 +38,14 @@ class Selection:
         return f"{len(self.variants):,} of {self.total:,} variants"
 
 
-def check_categories(text: str) -> tuple[str, ...]:
-    """`camera,robot` -> ("camera", "robot"); UnknownNameError naming the seven categories."""
+def check_categories(text: str, valid: tuple[str, ...] = CATEGORIES) -> tuple[str, ...]:
+    """`camera,robot` -> ("camera", "robot"); UnknownNameError naming the `valid` ones (LIBERO-plus's seven)."""
     chosen = tuple(c.strip() for c in text.split(",") if c.strip())
     for category in chosen:
-        if category not in CATEGORIES:
-            raise UnknownNameError("category", category, list(CATEGORIES))
+        if category not in valid:
+            raise UnknownNameError("category", category, list(valid))
     if not chosen:
-        raise ValueError(f"--category takes categories such as camera,robot; valid: {', '.join(CATEGORIES)}")
+        raise ValueError(f"--category takes categories such as {','.join(valid[:2])}; valid: {', '.join(valid)}")
     return chosen
 
 
@@ -114,4 +115,40 @@ def expand_official(spec: RunSpec, suite: Any, policy: PolicyIdentity) -> list[E
                 assets=spec.assets,
             )
         )
+    return episodes
+
+
+def expand_protocol(spec: RunSpec, suite: Any, policy: PolicyIdentity) -> list[EpisodeSpec]:
+    """The episodes of a suite whose tasks carry a fixed perturbation (LIBERO-PRO): init states 0..episodes-1 of
+    every selected task (of the selected categories), each paired with the unperturbed episode of its base task at
+    the same init state and step limit (`official.base_variant`: the same env and policy seeds)."""
+    prompt = spec.prompt or "clean"
+    episodes = []
+    for task in spec.selected_tasks(suite):
+        group, name, level, params = suite.episode_perturbation(task.suite, task.task_id, prompt)
+        if spec.categories is not None and group not in spec.categories:
+            continue
+        base = suite.base_task(task.suite, task.task_id)
+        max_steps = spec.max_steps if spec.max_steps is not None else suite.max_steps(task.suite)
+        for init_state in range(spec.episodes):
+            unperturbed = EpisodeSpec(
+                base.suite, base.task_id, base.name, base.instruction, init_state, NO_PERTURBATION, spec.seed,
+                max_steps, policy, spec.image_size,
+            )  # fmt: skip
+            fields = suite.protocol_fields(task.suite, task.task_id, init_state, prompt)
+            episodes.append(
+                EpisodeSpec(
+                    suite=task.suite,
+                    task_id=task.task_id,
+                    task_name=task.name,
+                    instruction=task.instruction,
+                    init_state=init_state,
+                    perturbation=PerturbationSpec(group=group, name=name, level=level, params=params),
+                    seed=spec.seed,
+                    max_steps=max_steps,
+                    policy=policy,
+                    image_size=spec.image_size,
+                    official=fields | {"max_steps": max_steps, "base_variant": unperturbed.variant},
+                )
+            )
     return episodes

@@ -32,7 +32,7 @@ import numpy as np
 
 from tlcbench.perturbations.base import InstructionEdit, ObservationEdit, SceneEdit
 from tlcbench.perturbations.liberoplus_noise import corrupt
-from tlcbench.perturbations.scene import Scene
+from tlcbench.perturbations.scene import Scene, object_start_positions
 
 __all__ = [
     "ROBOT_INIT_MODES",
@@ -152,12 +152,7 @@ class LayoutVariant(_FixedParameters, SceneEdit):
     description: ClassVar[str] = "LIBERO-plus's layout of an official variant (its own BDDL and init state)"
 
     def apply(self, scene: Scene) -> dict[str, Any]:
-        m, d = scene.model, scene.data
-        starts = {}
-        for obj, joint in scene.movable_objects().items():
-            jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)
-            starts[obj] = [round(float(v), 5) for v in d.qpos[m.jnt_qposadr[jid] : m.jnt_qposadr[jid] + 3]]
-        return {"object_positions": starts}
+        return {"object_positions": object_start_positions(scene)}
 
 
 class SceneFiles(_FixedParameters, SceneEdit):

@@ -15,7 +15,14 @@ import numpy.typing as npt
 if TYPE_CHECKING:
     import mujoco
 
-__all__ = ["PlacementRegion", "Scene", "collision_geoms_by_root", "geom_corners", "geom_world_boxes"]
+__all__ = [
+    "PlacementRegion",
+    "Scene",
+    "collision_geoms_by_root",
+    "geom_corners",
+    "geom_world_boxes",
+    "object_start_positions",
+]
 
 _CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
 
@@ -107,3 +114,15 @@ class Scene(Protocol):
 
     def end_effector_pos(self) -> npt.NDArray[Any]:
         """World position of the end-effector site."""
+
+
+def object_start_positions(scene: Scene) -> dict[str, list[float]]:
+    """Where each movable object is now (world xyz, 0.01 mm): what a layout's record says about its start."""
+    import mujoco
+
+    m, d = scene.model, scene.data
+    starts = {}
+    for obj, joint in scene.movable_objects().items():
+        adr = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)]
+        starts[obj] = [round(float(v), 5) for v in d.qpos[adr : adr + 3]]
+    return starts

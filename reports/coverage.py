@@ -1,7 +1,8 @@
 """How much of an official benchmark a set of records covers ("7,045 of 10,030 variants").
 
 Records of official variants carry `official` {`benchmark`, `variant`, `suite_variants`, ...}; a table of them
-says over which variants its Total is pooled, since a run without LIBERO-plus's assets zip covers only part::
+says over which variants its Total is pooled, since a run without LIBERO-plus's assets zip covers only part (a
+LIBERO-PRO record's variant is one of its protocol's episodes: a task and an init state)::
 
     coverage_line(records)   # "coverage: 1,791 of 2,591 LIBERO-plus variants (libero_plus_goal 1,791 of 2,591)"
 """
@@ -13,7 +14,8 @@ from typing import Any
 
 __all__ = ["coverage_line"]
 
-BENCHMARK_NAMES = {"libero_plus": "LIBERO-plus"}
+# benchmark -> (its name, what its variants are)
+BENCHMARK_NAMES = {"libero_plus": ("LIBERO-plus", "variants"), "libero_pro": ("LIBERO-PRO", "protocol episodes")}
 
 
 def coverage_line(records: Iterable[Mapping[str, Any]]) -> str | None:
@@ -35,6 +37,6 @@ def coverage_line(records: Iterable[Mapping[str, Any]]) -> str | None:
         covered = sum(len(v) for v in suites.values())
         total = sum(totals[benchmark].values())
         parts = ", ".join(f"{s} {len(v):,} of {totals[benchmark][s]:,}" for s, v in sorted(suites.items()))
-        name = BENCHMARK_NAMES.get(benchmark, benchmark)
-        lines.append(f"coverage: {covered:,} of {total:,} {name} variants ({parts})")
+        name, unit = BENCHMARK_NAMES.get(benchmark, (benchmark, "variants"))
+        lines.append(f"coverage: {covered:,} of {total:,} {name} {unit} ({parts})")
     return "\n".join(lines)

@@ -32,6 +32,7 @@ __all__ = [
     "GROUP_COLUMNS",
     "MEAN",
     "POOLED",
+    "PRO_GROUP_COLUMNS",
     "SUITE_COLUMNS",
     "UNPERTURBED",
     "Cell",
@@ -62,6 +63,9 @@ GROUP_COLUMNS = {
     "noise": "Noise",
     "layout": "Layout",
 }
+
+# LIBERO-PRO's categories (its records carry them as the group): their own table, in LIBERO-PRO's order.
+PRO_GROUP_COLUMNS = {"object": "Object", "position": "Position", "language": "Language", "task": "Task"}
 
 
 class LayoutError(ValueError):
@@ -303,7 +307,8 @@ def success_layout(
         buckets.setdefault((policy, keys, column), _Bucket()).add(record)
         if by != "task":
             buckets.setdefault((policy, keys, POOLED), _Bucket()).add(record)
-    columns = _columns(by, {column for _, (_, column) in kept})
+    pro_only = all((record.get("official") or {}).get("benchmark") == "libero_pro" for record, _ in kept)
+    columns = _columns(by, {column for _, (_, column) in kept}, PRO_GROUP_COLUMNS if pro_only else GROUP_COLUMNS)
     all_columns = (*columns, POOLED) if by != "task" else tuple(columns)
 
     rows = []
@@ -319,11 +324,11 @@ def success_layout(
     return Layout(by, key_names, all_columns, tuple(rows), by != "task", with_mean, reference, policies)
 
 
-def _columns(by: LayoutBy, present: set[str]) -> list[str]:
+def _columns(by: LayoutBy, present: set[str], groups: Mapping[str, str]) -> list[str]:
     if by == "suite":
         return _ordered(present, list(SUITE_COLUMNS.values()))
     if by == "group":
-        return _ordered(present, list(GROUP_COLUMNS.values()))
+        return _ordered(present, list(groups.values()))
     if by == "level":
         levels = sorted({*LEVELS, *(int(c.removeprefix("Level ")) for c in present)})
         return [f"Level {level}" for level in levels]

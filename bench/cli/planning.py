@@ -160,6 +160,8 @@ def _check_official(suite: Any, options: OfficialOptions, perturb: str, grid: st
     from tlcbench.bench.registry import UnknownNameError
 
     given = [f"--{k.replace('_', '-')}" for k, v in vars(options).items() if v is not None and k != "assets"]
+    if hasattr(suite, "episode_perturbation"):
+        return _check_protocol(suite, options, perturb, grid)
     if not getattr(suite, "official", False):
         if given:
             fail(f"{', '.join(given)} only apply to the official-variant suites (libero_plus_*)")
@@ -193,6 +195,26 @@ def _check_official(suite: Any, options: OfficialOptions, perturb: str, grid: st
         "prompt": prompt,
         "assets": assets,
     }
+
+
+def _check_protocol(suite: Any, options: OfficialOptions, perturb: str, grid: str | None) -> dict[str, Any]:
+    """RunSpec fields of a LIBERO-PRO suite: --prompt and --category; the LIBERO-plus-only options are refused."""
+    from tlcbench.bench.official import check_categories
+    from tlcbench.bench.registry import UnknownNameError
+
+    plus_only = [f"--{k.replace('_', '-')}" for k in ("sample", "robot_init") if getattr(options, k) is not None]
+    if plus_only:
+        fail(f"{', '.join(plus_only)} only apply to the official-variant suites (libero_plus_*)")
+    if perturb != "none" or grid is not None:
+        fail(f"suite '{suite.name}' is LIBERO-PRO's, its episodes meet its own change: leave out --perturb and --grid")
+    prompt = options.prompt or "clean"
+    if prompt not in suite.prompts:
+        fail(str(UnknownNameError("--prompt mode", prompt, list(suite.prompts))))
+    try:
+        categories = check_categories(options.category, suite.categories) if options.category is not None else None
+    except (UnknownNameError, ValueError) as exc:
+        fail(str(exc))
+    return {"categories": categories, "prompt": prompt}
 
 
 def _official_selection(spec: RunSpec, suite: Any) -> tuple[list[Any], str]:

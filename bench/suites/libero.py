@@ -119,13 +119,15 @@ class LiberoTaskEnv(gym.Env):
         render_every_step: bool = True,
         render_mode: str | None = None,
         scene_options: Callable[[], Mapping[str, Any]] | None = None,
+        task: TaskInfo | None = None,
     ) -> None:
         unknown = [c for c in cameras if c not in CAMERA_KEYS]
         if unknown:
             raise ValueError(f"unknown camera(s) {unknown}; valid: {', '.join(CAMERA_KEYS)}")
         self.suite = suite
         self.task_id = task_id
-        self.task = suite_tasks(suite)[task_id]
+        # Another suite's task built on this one's scene (LIBERO-PRO): its own instruction and goal.
+        self.task = task if task is not None else suite_tasks(suite)[task_id]
         self.cameras = tuple(cameras)
         self.image_size = image_size
         self.privileged = privileged

@@ -14,6 +14,7 @@ import os
 import sys
 import warnings
 from collections.abc import Mapping
+from dataclasses import replace
 from functools import cache
 from typing import Any
 
@@ -21,7 +22,7 @@ import numpy as np
 
 from tlcbench.policies.base import TaskInfo
 
-__all__ = ["bddl_path", "control_env", "init_states", "quiet_imports", "suite_tasks"]
+__all__ = ["bddl_path", "bddl_task", "control_env", "init_states", "quiet_imports", "suite_tasks"]
 
 
 def quiet_imports() -> None:
@@ -46,25 +47,31 @@ def suite_tasks(benchmark_name: str) -> tuple[TaskInfo, ...]:
     """Task descriptions parsed from the BDDL files (no simulator built)."""
     quiet_imports()
     from libero.libero import get_libero_path
-    from libero.libero.envs.bddl_utils import robosuite_parse_problem
 
     bench = _libero_benchmark(benchmark_name)
     tasks = []
     for i in range(bench.n_tasks):
         task = bench.get_task(i)
-        problem = robosuite_parse_problem(bddl_path(task, get_libero_path("bddl_files")))
-        tasks.append(
-            TaskInfo(
-                suite=benchmark_name,
-                task_id=i,
-                name=task.name,
-                instruction=task.language,
-                goal=tuple(tuple(str(a).lower() for a in pred) for pred in problem["goal_state"]),
-                objects=tuple(sorted(n for names in problem["objects"].values() for n in names)),
-                fixtures=tuple(sorted(n for names in problem["fixtures"].values() for n in names)),
-            )
-        )
+        info = bddl_task(bddl_path(task, get_libero_path("bddl_files")), benchmark_name, i, task.name)
+        tasks.append(replace(info, instruction=task.language))  # LIBERO's, built from the file name
     return tuple(tasks)
+
+
+def bddl_task(path: str, suite: str, task_id: int, name: str) -> TaskInfo:
+    """A task as its BDDL file describes it: goal, objects, fixtures, and its `(:language ...)` as instruction."""
+    quiet_imports()
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    problem = robosuite_parse_problem(path)
+    return TaskInfo(
+        suite=suite,
+        task_id=task_id,
+        name=name,
+        instruction=" ".join(problem["language_instruction"]),
+        goal=tuple(tuple(str(a).lower() for a in pred) for pred in problem["goal_state"]),
+        objects=tuple(sorted(n for names in problem["objects"].values() for n in names)),
+        fixtures=tuple(sorted(n for names in problem["fixtures"].values() for n in names)),
+    )
 
 
 def bddl_path(task: Any, root: str) -> str:
