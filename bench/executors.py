@@ -31,12 +31,21 @@ from typing import Any, Protocol
 
 from tlcbench.bench.episodes import EpisodeSpec
 from tlcbench.bench.faults import POLICY_ERROR_PREFIX, TIMEOUT_PREFIX
+from tlcbench.bench.lockstep import run_lockstep
 from tlcbench.bench.registry import POLICIES, SUITES
 from tlcbench.bench.rollout import EpisodeInterrupted, error_record, run_episode
 from tlcbench.policies.base import Policy
 from tlcbench.reports.record_format import STATUS_ERROR
 
-__all__ = ["Executor", "InProcessExecutor", "ProcessPoolExecutor", "Worker", "WorkerSetup", "build_policy"]
+__all__ = [
+    "EpisodeChunks",
+    "Executor",
+    "InProcessExecutor",
+    "ProcessPoolExecutor",
+    "Worker",
+    "WorkerSetup",
+    "build_policy",
+]
 
 
 def build_policy(name: str, checkpoint: str | None = None, **options: Any) -> Policy:
@@ -75,14 +84,23 @@ class _PolicyGuard:
 
 
 class Worker:
-    """Runs episode specs with one policy, rebuilding the env only when the task changes."""
+    """Runs episode specs with one policy, rebuilding the env only when the task changes.
 
-    def __init__(self, policy: Policy, suite: Any, videos: bool = False) -> None:
+    With `envs_per_worker` K above 1, `run_many` steps K episodes in lockstep, each on its own env, with one
+    batched policy call per step (`bench.lockstep`); `run` is one episode on the first env.
+    """
+
+    def __init__(self, policy: Policy, suite: Any, videos: bool = False, envs_per_worker: int = 1) -> None:
+        if envs_per_worker < 1:
+            raise ValueError(f"envs per worker must be at least 1, got {envs_per_worker}")
+        if envs_per_worker > 1 and not getattr(policy, "batches", False):
+            name = policy.identity.name
+            raise ValueError(f"policy '{name}' cannot act for several episodes at once: use --envs-per-worker 1")
         self.policy = policy
         self.suite = suite  # a suite of the SUITES registry: make_env(part, task_id, ...), tasks(part), cameras
         self.videos = videos  # film every episode: every camera of the suite, rendered every step
-        self._env: Any = None
-        self._env_for_key: tuple | None = None
+        self.envs_per_worker = envs_per_worker
+        self._envs: dict[int, tuple[tuple, Any]] = {}  # slot -> (what it was built for, env)
 
     def run(self, spec: EpisodeSpec, should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
         """The record of one episode; never raises for a failure of the policy or the env.
@@ -93,30 +111,67 @@ class Worker:
             # The key names a policy: running another one under it would file wrong results.
             return error_record(spec, f"worker policy {self.policy.identity} is not the episode's {spec.policy}")
         try:
-            env = self._env_for(spec)
+            env = self._env_for(0, spec)
             task = self.suite.tasks(spec.suite)[spec.task_id]
         except Exception as exc:
-            self._drop_env()
+            self.drop_env(0)
             return error_record(spec, exc)
         guard = _PolicyGuard(self.policy)
         record = run_episode(env, guard, spec, task, should_stop, film=self.videos)  # type: ignore[arg-type]
+        return self._filed(0, record, guard.raised)
+
+    def run_many(
+        self,
+        specs: Iterable[EpisodeSpec],
+        should_stop: Callable[[], bool] | None = None,
+        episode_timeout: float | None = None,
+    ) -> Iterator[dict[str, Any]]:
+        """The records of `specs`, `envs_per_worker` of them in lockstep, each as it ends (in finishing order).
+
+        An episode over `episode_timeout` seconds (polled every step) ends as a timeout error record;
+        EpisodeInterrupted is raised when `should_stop` answers True (the episodes in progress are abandoned).
+        """
+        pending = iter(specs)
+
+        def env_for(slot: int, spec: EpisodeSpec) -> Any:
+            if spec.policy != self.policy.identity:
+                raise ValueError(f"worker policy {self.policy.identity} is not the episode's {spec.policy}")
+            return self._env_for(slot, spec)
+
+        timeout = episode_timeout
+        for slot, record, policy_failed in run_lockstep(
+            lambda: next(pending, None),
+            env_for,
+            self.policy,  # type: ignore[arg-type]
+            lambda spec: self.suite.tasks(spec.suite)[spec.task_id],
+            self.envs_per_worker,
+            should_stop,
+            deadline_of=None if timeout is None else lambda _: time.monotonic() + timeout,
+            timeout_record=lambda spec: error_record(spec, timeout_message(timeout or 0.0)),
+            film=self.videos,
+        ):
+            yield self._filed(slot, record, policy_failed)
+
+    def _filed(self, slot: int, record: dict[str, Any], policy_failed: bool) -> dict[str, Any]:
+        """The record as it is stored: a policy's failure marked so (never retried); a failed env dropped."""
         if record["status"] == STATUS_ERROR:
-            if guard.raised or record["error"] == "non-finite action":
+            if policy_failed or record["error"] == "non-finite action":
                 record["error"] = POLICY_ERROR_PREFIX + record["error"]  # see bench.faults: never retried
-            self._drop_env()  # an env that raised mid-episode may be left half-stepped: never reuse it
+            self.drop_env(slot)  # an env that raised mid-episode may be left half-stepped: never reuse it
         return record
 
-    def _env_for(self, spec: EpisodeSpec) -> Any:
+    def _env_for(self, slot: int, spec: EpisodeSpec) -> Any:
         # Tasks that share a scene (the official variants of one base task) share the env: soft resets apply.
         scene = getattr(self.suite, "scene_key", None)
         where = scene(spec.suite, spec.task_id) if scene is not None else (spec.suite, spec.task_id)
         key = (where, spec.max_steps, spec.image_size)
-        if self._env is None or key != self._env_for_key:
-            self._drop_env()
+        built = self._envs.get(slot)
+        if built is None or built[0] != key:
+            self.drop_env(slot)
             cameras = tuple(self.policy.cameras)
             if self.videos:  # the film shows every camera, whichever the policy reads
                 cameras = tuple(getattr(self.suite, "cameras", cameras))
-            self._env = self.suite.make_env(
+            env = self.suite.make_env(
                 spec.suite,
                 spec.task_id,
                 cameras=cameras,
@@ -125,17 +180,24 @@ class Worker:
                 max_steps=spec.max_steps,
                 **({"assets": spec.assets} if spec.assets is not None else {}),
             )
-            self._env_for_key = key
-        return self._env
+            self._envs[slot] = (key, env)
+        return self._envs[slot][1]
 
-    def _drop_env(self) -> None:
-        env, self._env, self._env_for_key = self._env, None, None
-        if env is not None:
-            with contextlib.suppress(Exception):  # a broken env must not hide the episode's own error
-                env.close()
+    def warm(self, spec: EpisodeSpec) -> None:
+        """Build and reset the env of every slot for `spec`'s task (so timings that follow leave the build out)."""
+        for slot in range(self.envs_per_worker):
+            self._env_for(slot, spec).reset(seed=0, options={"init_state": spec.init_state})
+
+    def drop_env(self, slot: int | None = None) -> None:
+        """Close the env of `slot` (None: every env), so that its next episode builds a fresh one."""
+        for index in list(self._envs) if slot is None else [slot]:
+            built = self._envs.pop(index, None)
+            if built is not None:
+                with contextlib.suppress(Exception):  # a broken env must not hide the episode's own error
+                    built[1].close()
 
     def close(self) -> None:
-        self._drop_env()
+        self.drop_env()
         self.policy.close()
 
 
@@ -148,10 +210,11 @@ class WorkerSetup:
     checkpoint: str | None = None
     policy_options: tuple[tuple[str, Any], ...] = ()
     videos: bool = False
+    envs_per_worker: int = 1
 
     def build(self) -> Worker:
         policy = build_policy(self.policy, self.checkpoint, **dict(self.policy_options))
-        return Worker(policy, SUITES.get(self.suite), videos=self.videos)
+        return Worker(policy, SUITES.get(self.suite), videos=self.videos, envs_per_worker=self.envs_per_worker)
 
 
 class Executor(Protocol):
@@ -186,6 +249,12 @@ class InProcessExecutor:
         self._deadline = float("inf")
 
     def run(self, episodes: Iterable[EpisodeSpec]) -> Iterator[dict[str, Any]]:
+        if self.worker.envs_per_worker > 1:
+            try:
+                yield from self.worker.run_many(episodes, lambda: self._stopping, self.episode_timeout)
+            except EpisodeInterrupted:
+                return  # the episodes in progress are abandoned: a resume runs them again
+            return
         for spec in episodes:
             if self._stopping:
                 return
@@ -196,7 +265,7 @@ class InProcessExecutor:
             except EpisodeInterrupted:
                 if self._stopping:
                     return  # the episode in progress is abandoned: a resume runs it again
-                self.worker._drop_env()  # ended mid-episode: never reuse that env
+                self.worker.drop_env()  # ended mid-episode: never reuse that env
                 record = error_record(spec, timeout_message(self.episode_timeout or 0.0))
             finally:
                 self._deadline = float("inf")
@@ -247,7 +316,8 @@ def _close_process_worker() -> None:
             _process_worker.close()
 
 
-def _run_in_process(spec: EpisodeSpec) -> dict[str, Any]:
+def _run_in_process(specs: list[EpisodeSpec], episode_timeout: float | None = None) -> list[dict[str, Any]]:
+    """The records of a chunk of episodes: one (`run`), or `envs_per_worker` in lockstep (`run_many`)."""
     global _process_worker
     if _process_worker is None:
         assert _process_setup is not None, "pool worker used without its initializer"
@@ -257,7 +327,35 @@ def _run_in_process(spec: EpisodeSpec) -> dict[str, Any]:
             sys.modules["torch"].set_num_threads(_process_threads)
         # multiprocessing ends its children with os._exit, which skips atexit: its own finalizers still run.
         multiprocessing.util.Finalize(None, _close_process_worker, exitpriority=10)
-    return _process_worker.run(spec)
+    if len(specs) == 1 and _process_worker.envs_per_worker == 1:
+        return [_process_worker.run(specs[0])]
+    return list(_process_worker.run_many(specs, episode_timeout=episode_timeout))
+
+
+class EpisodeChunks:
+    """The episodes in consecutive chunks of `size` (the last may be shorter): a worker's unit of work.
+
+    Asked again after it ran dry, it asks its episodes again (it never caches the end), so an episode put back
+    into a `faults.EpisodeQueue` meanwhile is still handed out.
+    """
+
+    def __init__(self, episodes: Iterable[EpisodeSpec], size: int) -> None:
+        self._episodes = iter(episodes)
+        self._size = size
+
+    def __iter__(self) -> EpisodeChunks:
+        return self
+
+    def __next__(self) -> list[EpisodeSpec]:
+        chunk = []
+        for _ in range(self._size):
+            spec = next(self._episodes, None)
+            if spec is None:
+                break
+            chunk.append(spec)
+        if not chunk:
+            raise StopIteration
+        return chunk
 
 
 class ProcessPoolExecutor:
@@ -313,10 +411,10 @@ class ProcessPoolExecutor:
                 process.join(timeout=10)
 
     def run(self, episodes: Iterable[EpisodeSpec]) -> Iterator[dict[str, Any]]:
-        pending = iter(episodes)
-        in_flight: dict[cf.Future, EpisodeSpec] = {}
+        pending = EpisodeChunks(episodes, self.setup.envs_per_worker)
+        in_flight: dict[cf.Future, list[EpisodeSpec]] = {}
         started: dict[cf.Future, float] = {}
-        abandoned: list[EpisodeSpec] = []  # in flight when a pool was ended for a timeout: not failed, run again
+        abandoned: list[list[EpisodeSpec]] = []  # in flight when a pool was ended for a timeout: run again
         pool = self._start_pool()
         finished = False
         try:
@@ -324,13 +422,13 @@ class ProcessPoolExecutor:
                 broken: list[dict[str, Any]] = []
                 while (
                     len(in_flight) < self.max_in_flight
-                    and (spec := abandoned.pop(0) if abandoned else next(pending, None)) is not None
+                    and (chunk := abandoned.pop(0) if abandoned else next(pending, None)) is not None
                 ):
                     try:
-                        future = pool.submit(_run_in_process, spec)
-                        in_flight[future], started[future] = spec, time.monotonic()
+                        future = pool.submit(_run_in_process, chunk, self.episode_timeout)
+                        in_flight[future], started[future] = chunk, time.monotonic()
                     except BrokenProcessPool as exc:  # broke since the last wait: this one never started
-                        broken.append(error_record(spec, exc))
+                        broken.extend(error_record(spec, exc) for spec in chunk)
                         break
                 if not in_flight and not broken:
                     finished = True
@@ -339,20 +437,22 @@ class ProcessPoolExecutor:
                     # A timeout, to notice a stop request: the driver's signal handler only sets a flag.
                     done, _ = cf.wait(in_flight, timeout=STOP_POLL_S, return_when=cf.FIRST_COMPLETED)
                     for future in done:  # also after a stop request: a finished episode is worth keeping
-                        spec = in_flight.pop(future)
+                        chunk = in_flight.pop(future)
                         started.pop(future, None)
                         try:
-                            record = future.result()
+                            records = future.result()
                         except BrokenProcessPool as exc:
-                            broken.append(error_record(spec, exc))
+                            broken.extend(error_record(spec, exc) for spec in chunk)
                             continue
                         except Exception as exc:  # raised in the worker outside the episode, or not picklable
-                            record = error_record(spec, exc)
-                        yield record
+                            records = [error_record(spec, exc) for spec in chunk]
+                        yield from records
                 if broken:
                     # Every future of a broken pool fails: all episodes in flight are lost with it.
                     lost = [
-                        error_record(spec, "BrokenProcessPool: a worker process died") for spec in in_flight.values()
+                        error_record(spec, "BrokenProcessPool: a worker process died")
+                        for chunk in in_flight.values()
+                        for spec in chunk
                     ]
                     in_flight.clear()
                     self._stop_pool(pool, graceful=False)
@@ -360,10 +460,11 @@ class ProcessPoolExecutor:
                     pool = self._start_pool()
                 elif self.episode_timeout is not None:
                     now = time.monotonic()
-                    late = [f for f in in_flight if now - started[f] > self.episode_timeout]
+                    # A chunk of K episodes in lockstep ends its own late episodes; this ends a hung process.
+                    late = [f for f in in_flight if now - started[f] > self.episode_timeout * len(in_flight[f])]
                     if late:
                         message = timeout_message(self.episode_timeout)
-                        timed_out = [error_record(in_flight.pop(f), message) for f in late]
+                        timed_out = [error_record(spec, message) for f in late for spec in in_flight.pop(f)]
                         abandoned.extend(in_flight.values())
                         in_flight.clear()
                         self._stop_pool(pool, graceful=False)  # kills the hung process with the others

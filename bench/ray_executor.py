@@ -20,7 +20,7 @@ from collections.abc import Iterable, Iterator
 from typing import Any
 
 from tlcbench.bench.episodes import EpisodeSpec
-from tlcbench.bench.executors import STOP_POLL_S, Worker, WorkerSetup, timeout_message
+from tlcbench.bench.executors import STOP_POLL_S, EpisodeChunks, Worker, WorkerSetup, timeout_message
 from tlcbench.bench.rollout import error_record
 
 __all__ = ["RayExecutor", "import_ray"]
@@ -46,14 +46,16 @@ class _EpisodeActor:
         self.setup = setup
         self.worker: Worker | None = None
 
-    def run(self, spec: EpisodeSpec) -> dict[str, Any]:
+    def run(self, specs: list[EpisodeSpec], episode_timeout: float | None = None) -> list[dict[str, Any]]:
         if self.worker is None:
-            # Built here rather than in __init__: a failure becomes this episode's error, not a dead actor.
+            # Built here rather than in __init__: a failure becomes these episodes' error, not a dead actor.
             try:
                 self.worker = self.setup.build()
             except Exception as exc:
-                return error_record(spec, exc)
-        return self.worker.run(spec)
+                return [error_record(spec, exc) for spec in specs]
+        if len(specs) == 1 and self.worker.envs_per_worker == 1:
+            return [self.worker.run(specs[0])]
+        return list(self.worker.run_many(specs, episode_timeout=episode_timeout))
 
     def close(self) -> None:
         if self.worker is not None:
@@ -112,8 +114,8 @@ class RayExecutor:
         )(_EpisodeActor)
         actors = [actor_class.remote(self.setup) for _ in range(self.workers)]
         idle = list(range(self.workers))
-        in_flight: dict[Any, tuple[int, EpisodeSpec, float]] = {}  # object ref -> actor index, episode, start
-        pending = iter(episodes)
+        in_flight: dict[Any, tuple[int, list[EpisodeSpec], float]] = {}  # ref -> actor index, episodes, start
+        pending = EpisodeChunks(episodes, self.setup.envs_per_worker)
         finished = False
 
         def replace(index: int) -> None:
@@ -123,34 +125,37 @@ class RayExecutor:
 
         try:
             while not self._stopping:
-                while idle and (spec := next(pending, None)) is not None:
+                while idle and (chunk := next(pending, None)) is not None:
                     index = idle.pop()
-                    in_flight[actors[index].run.remote(spec)] = (index, spec, time.monotonic())
+                    in_flight[actors[index].run.remote(chunk, self.episode_timeout)] = (index, chunk, time.monotonic())
                 if not in_flight:
                     finished = True
                     return
                 # A timeout, to notice a stop request or an episode over time.
                 done, _ = ray.wait(list(in_flight), num_returns=1, timeout=STOP_POLL_S)
                 for ref in done:  # also after a stop request: a finished episode is worth keeping
-                    index, spec, _ = in_flight.pop(ref)
+                    index, chunk, _ = in_flight.pop(ref)
                     idle.append(index)
                     try:
-                        record = ray.get(ref)
+                        records = ray.get(ref)
                     except RayActorError as exc:
-                        record = error_record(spec, f"WorkerDied: the Ray actor died ({type(exc).__name__})")
+                        died = f"WorkerDied: the Ray actor died ({type(exc).__name__})"
+                        records = [error_record(spec, died) for spec in chunk]
                         replace(index)
                     except Exception as exc:  # raised in the actor outside the episode, or not serializable
                         last = (str(exc).strip().splitlines() or [""])[-1]  # a remote traceback ends with the message
-                        record = error_record(spec, f"{type(exc).__name__}: {last}")
-                    yield record
+                        records = [error_record(spec, f"{type(exc).__name__}: {last}") for spec in chunk]
+                    yield from records
                 if self.episode_timeout is not None:
                     now = time.monotonic()
-                    for ref, (index, spec, start) in list(in_flight.items()):
-                        if now - start > self.episode_timeout:
+                    for ref, (index, chunk, start) in list(in_flight.items()):
+                        # A chunk in lockstep ends its own late episodes; this ends a hung actor.
+                        if now - start > self.episode_timeout * len(chunk):
                             del in_flight[ref]
                             replace(index)  # kills the hung actor's process
                             idle.append(index)
-                            yield error_record(spec, timeout_message(self.episode_timeout))
+                            for spec in chunk:
+                                yield error_record(spec, timeout_message(self.episode_timeout))
         finally:
             if finished:
                 with contextlib.suppress(Exception):

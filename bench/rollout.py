@@ -29,7 +29,7 @@ from tlcbench.bench.videos import MEDIA_KEY, EpisodeFilm
 from tlcbench.policies.base import Policy, TaskInfo
 from tlcbench.reports.record_format import STATUS_ERROR, STATUS_OK
 
-__all__ = ["EpisodeEnv", "EpisodeInterrupted", "error_record", "run_episode"]
+__all__ = ["EpisodeEnv", "EpisodeInterrupted", "EpisodeRun", "error_record", "run_episode"]
 
 
 class EpisodeEnv(Protocol):
@@ -126,6 +126,80 @@ def _attach_film(record: dict[str, Any], frames: EpisodeFilm) -> None:
         record[MEDIA_KEY] = media
 
 
+class EpisodeRun:
+    """One episode on its env, step by step, for any driver of the policy (one episode, or several in lockstep).
+
+    `reset` wraps the env in the episode's perturbations and resets it; `advance` steps it with an action; `fail`
+    ends it as an error; `finish` returns its record. `obs`, `instruction` and `steps` are what the policy needs.
+    """
+
+    def __init__(self, env: EpisodeEnv, spec: EpisodeSpec, *, eager: bool = False, film: bool = False) -> None:
+        self.spec = spec
+        self.record = _base_record(spec)
+        self.frames = EpisodeFilm() if film else None
+        self.eager = eager or film
+        self.base = env
+        self.env: Any = env
+        self.instruction: str = self.record["policy_instruction"]
+        self.obs: dict[str, Any] = {}
+        self.steps = 0
+        self.success = False
+        self.done = False
+        self.sim_s = self.policy_s = 0.0
+        self.started = time.perf_counter()
+        _, self.perturbation_seed, self.policy_seed = spec.seeds()
+
+    def reset(self, render: bool) -> None:
+        """Perturb and reset the env; `render`: the policy reads the first observation's images."""
+        self.env = _perturbed(self.base, self.spec, self.perturbation_seed, self.record)
+        t0 = time.perf_counter()
+        obs, info = self.env.reset(
+            seed=self.spec.env_seed(), options={"init_state": self.spec.init_state, "render": self.eager or render}
+        )
+        self.sim_s += time.perf_counter() - t0
+        self.obs = obs
+        if self.frames is not None:
+            self.frames.add(obs)
+        if info.get("perturbation_measured"):
+            self.record["perturbation"]["measured"] = info["perturbation_measured"]
+        self.instruction = self.record["policy_instruction"] = info.get("instruction", self.instruction)
+        self.done = self.spec.max_steps < 1
+
+    def advance(self, action: np.ndarray, render_next: bool) -> None:
+        """Step with `action`; `render_next`: the policy reads the next observation's images."""
+        if not np.isfinite(action).all():
+            raise NonFiniteActionError("non-finite action")
+        t0 = time.perf_counter()
+        self.base.request_frame(self.eager or render_next)
+        obs, _, terminated, truncated, info = self.env.step(action)
+        self.sim_s += time.perf_counter() - t0
+        self.obs = obs
+        self.steps += 1
+        if self.frames is not None:
+            self.frames.add(obs)
+        if terminated:  # LIBERO terminates on success only; another suite may say otherwise in info
+            self.success = bool(info.get("is_success", True))
+        self.done = bool(terminated or truncated) or self.steps >= self.spec.max_steps
+
+    def fail(self, exc: BaseException) -> None:
+        """End the episode as an error (a harness failure, never counted as a policy failure)."""
+        error = str(exc) if isinstance(exc, NonFiniteActionError) else _describe(exc)
+        self.record.update(status=STATUS_ERROR, error=error)
+        self.done = True
+
+    def finish(self) -> dict[str, Any]:
+        if self.frames is not None:
+            _attach_film(self.record, self.frames)
+        self.record.update(
+            success=self.success and self.record["status"] == STATUS_OK,
+            steps=self.steps,
+            wall_s=round(time.perf_counter() - self.started, 4),
+            sim_s=round(self.sim_s, 4),
+            policy_s=round(self.policy_s, 4),
+        )
+        return self.record
+
+
 def run_episode(
     env: EpisodeEnv,
     policy: Policy,
@@ -143,67 +217,22 @@ def run_episode(
     there and the reset retried forever.
     """
     stop = should_stop or _never
-    record = _base_record(spec)
-    frames = EpisodeFilm() if film else None
-    eager = eager or film
-    instruction = record["policy_instruction"]
+    run = EpisodeRun(env, spec, eager=eager, film=film)
     clock = time.perf_counter
-    sim_s = policy_s = 0.0
-    steps = 0
-    success = False
-    start = clock()
     try:
         if stop():
             raise EpisodeInterrupted
-        _, perturbation_seed, policy_seed = spec.seeds()
-        base = env
-        env = _perturbed(env, spec, perturbation_seed, record)
         t0 = clock()
-        policy.reset(policy_seed, task)
-        t1 = clock()
-        obs, info = env.reset(
-            seed=spec.env_seed(), options={"init_state": spec.init_state, "render": eager or policy.needs_frame(0)}
-        )
-        t2 = clock()
-        policy_s += t1 - t0
-        sim_s += t2 - t1
-        if frames is not None:
-            frames.add(obs)
-        if info.get("perturbation_measured"):
-            record["perturbation"]["measured"] = info["perturbation_measured"]
-        instruction = record["policy_instruction"] = info.get("instruction", instruction)
-        for t in range(spec.max_steps):
+        policy.reset(run.policy_seed, task)
+        run.policy_s += clock() - t0
+        run.reset(policy.needs_frame(0))
+        while not run.done:
             if stop():
                 raise EpisodeInterrupted
             t0 = clock()
-            action = policy.act(obs, instruction)
-            t1 = clock()
-            if not np.isfinite(action).all():
-                raise NonFiniteActionError("non-finite action")
-            base.request_frame(eager or policy.needs_frame(t + 1))
-            obs, _, terminated, truncated, info = env.step(action)
-            t2 = clock()
-            policy_s += t1 - t0
-            sim_s += t2 - t1
-            steps = t + 1
-            if frames is not None:
-                frames.add(obs)
-            if terminated:  # LIBERO terminates on success only; another suite may say otherwise in info
-                success = bool(info.get("is_success", True))
-                break
-            if truncated:
-                break
-    except NonFiniteActionError as exc:
-        record.update(status=STATUS_ERROR, error=str(exc))
+            action = policy.act(run.obs, run.instruction)
+            run.policy_s += clock() - t0
+            run.advance(action, policy.needs_frame(run.steps + 1))
     except Exception as exc:  # any harness failure is recorded, never counted as a policy failure
-        record.update(status=STATUS_ERROR, error=_describe(exc))
-    if frames is not None:
-        _attach_film(record, frames)
-    record.update(
-        success=success and record["status"] == STATUS_OK,
-        steps=steps,
-        wall_s=round(clock() - start, 4),
-        sim_s=round(sim_s, 4),
-        policy_s=round(policy_s, 4),
-    )
-    return record
+        run.fail(exc)
+    return run.finish()

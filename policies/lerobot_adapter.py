@@ -18,12 +18,15 @@ import contextlib
 import hashlib
 import json
 from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Self
 
 import numpy as np
 
 from tlcbench.policies.base import PolicyIdentity, TaskInfo
+from tlcbench.policies.batching import episode_noise, merged_batch, merged_queues, split_queues
 from tlcbench.policies.lerobot_checkpoint import (
     CheckpointError,
     checkpoint_config,
@@ -56,6 +59,24 @@ __all__ = [
     "TLCDiTNoFilmNoCNN",
     "TLCDiTNoFilmNoCoord",
 ]
+
+ACTION_KEY = "action"  # LeRobot's key of the action queue
+
+
+@dataclass
+class EpisodeState:
+    """One episode of a LeRobot policy: its sampling generator, LeRobot's queues, the frames it has seen."""
+
+    generator: Any  # torch.Generator, on the CPU
+    queues: dict[str, deque[Any]] | None  # the policy's `_queues` for this episode (None: a type without them)
+    fresh: deque[bool]  # whether each of the last observations carried rendered images
+    last_pixels: dict[str, np.ndarray] | None = None
+    step: int = 0
+
+
+def _as_numpy(action: Any) -> np.ndarray:
+    return action.reshape(-1).float().cpu().numpy().astype(np.float64)
+
 
 # -- The adapter --
 
@@ -155,9 +176,9 @@ class LeRobotPolicy:
         every_step = getattr(config, "temporal_ensemble_coeff", None) is not None
         self.n_action_steps = 1 if every_step else int(getattr(config, "n_action_steps", 1))
         self._env_preprocessor = libero_env_preprocessor()
-        self._step = 0
-        self._fresh: deque[bool] = deque(maxlen=self.n_obs_steps)
-        self._last_pixels: dict[str, np.ndarray] | None = None
+        # Episodes plan together only through LeRobot's per-episode queues (ACT's ensembler keeps its own state).
+        self.batches = hasattr(policy, "_queues") and not every_step
+        self._episode: EpisodeState | None = None
 
     def _check_variant(self, settings: dict[str, Any]) -> None:
         """Entries that stand for one setting of a policy type (TLC-DiT's ablations) check its config here."""
@@ -168,39 +189,99 @@ class LeRobotPolicy:
         """Every task is accepted: a learned policy pursues whatever the instruction says."""
 
     def reset(self, seed: np.random.SeedSequence, task: TaskInfo) -> None:
-        import torch
-
-        # LeRobot samples noise from torch's global generator: seed it from the episode.
-        torch.manual_seed(int(seed.generate_state(1)[0]))
-        self.policy.reset()
-        self._step = 0
-        self._fresh.clear()
-        self._last_pixels = None
+        self._episode = self.begin_episode(seed, task)
 
     def needs_frame(self, step: int) -> bool:
         return bool(self.cameras) and frame_needed(step, self.n_obs_steps, self.n_action_steps)
 
     def act(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
+        if self._episode is None:
+            raise RuntimeError("act() before reset()")
+        return self.act_batch([self._episode], [observation], [instruction])[0]
+
+    # -- Several episodes at once (bench.lockstep) --
+
+    def begin_episode(self, seed: np.random.SeedSequence, task: TaskInfo) -> EpisodeState:
+        """A new episode's state: its own LeRobot queues, and its own generator for every sampling draw."""
         import torch
 
+        generator = torch.Generator().manual_seed(int(seed.generate_state(1)[0]))
+        torch.manual_seed(int(seed.generate_state(2)[1]))  # what else LeRobot might draw (not the sampling noise)
+        self.policy.reset()
+        queues = getattr(self.policy, "_queues", None)
+        return EpisodeState(generator, queues, deque(maxlen=self.n_obs_steps))
+
+    def act_batch(
+        self, states: Sequence[EpisodeState], observations: Sequence[dict[str, Any]], instructions: Sequence[str]
+    ) -> list[np.ndarray]:
+        """The next action of each episode; the episodes at a chunk boundary are planned in one batched call.
+
+        Each row's noise comes from its episode's generator, so an episode's actions do not depend on its batch.
+        The states change only once every action is there (a caller may retry the episodes one by one).
+        """
+        import torch
+
+        if len(states) > 1 and not self.batches:
+            raise ValueError(f"policy '{self.name}' plans one episode at a time (its LeRobot type keeps no queues)")
+        seen = [self._frames(s, o) for s, o in zip(states, observations, strict=True)]
+        inputs = [
+            self.preprocessor(libero_to_lerobot(visible, instruction, self._env_preprocessor))
+            for (visible, _, _), instruction in zip(seen, instructions, strict=True)
+        ]
+        actions: dict[int, np.ndarray] = {}
+        queues: dict[int, dict[str, deque[Any]] | None] = {}
+        planning = [i for i, s in enumerate(states) if len(states) > 1 and not s.queues[ACTION_KEY]]
+        if planning:  # first: nothing of any state has changed if it raises
+            primed = [self._primed(states[i], inputs[i]) for i in planning]
+            self.policy._queues = merged_queues(primed)
+            batch = merged_batch([inputs[i] for i in planning])
+            with torch.inference_mode(), episode_noise([states[i].generator for i in planning]):
+                planned = self.postprocessor(self.policy.select_action(batch))
+            split_queues(self.policy._queues, primed)
+            for row, i in enumerate(planning):
+                actions[i], queues[i] = _as_numpy(planned[row : row + 1]), primed[row]
+        for i, state in enumerate(states):
+            if i not in actions:
+                if state.queues is not None:
+                    self.policy._queues = {key: deque(q, maxlen=q.maxlen) for key, q in state.queues.items()}
+                with torch.inference_mode(), episode_noise([state.generator]):
+                    actions[i] = _as_numpy(self.postprocessor(self.policy.select_action(inputs[i])))
+                queues[i] = getattr(self.policy, "_queues", None)
+        for i, state in enumerate(states):
+            state.queues = queues[i]
+            _, state.last_pixels, fresh = seen[i]
+            state.fresh.append(fresh)
+            state.step += 1
+        return [actions[i] for i in range(len(states))]
+
+    def _frames(
+        self, state: EpisodeState, observation: dict[str, Any]
+    ) -> tuple[dict[str, Any], dict[str, np.ndarray], bool]:
+        """What the policy sees of an observation (the last rendered frame stands in for unrendered ones), and the
+        frame it keeps; checks that a plan never reads a stand-in frame."""
         wanted = [key.removeprefix("observation.images.") for key in self.image_keys]
         pixels = observation.get("pixels") or {}
         fresh = all(name in pixels for name in wanted)
-        if fresh:
-            self._last_pixels = {name: pixels[name] for name in wanted}
-        elif self._last_pixels is None:
-            raise RuntimeError(f"the first observation of an episode must carry camera images {wanted}")
-        self._fresh.append(fresh)
-        if self._step % self.n_action_steps == 0 and not all(self._fresh):
+        last = {name: pixels[name] for name in wanted} if fresh else state.last_pixels
+        if last is None:
+            if wanted:
+                raise RuntimeError(f"the first observation of an episode must carry camera images {wanted}")
+            last = {}
+        if state.step % self.n_action_steps == 0 and not all([*state.fresh, fresh][-self.n_obs_steps :]):
             # A stand-in frame may only fill queue slots that are gone before the next plan.
-            raise RuntimeError(f"step {self._step}: planning from a frame that was not rendered (needs_frame ignored)")
-        visible = {"robot_state": observation["robot_state"], "pixels": self._last_pixels or {}}
-        batch = self.preprocessor(libero_to_lerobot(visible, instruction, self._env_preprocessor))
-        with torch.inference_mode():
-            action = self.policy.select_action(batch)
-        action = self.postprocessor(action)
-        self._step += 1
-        return action.reshape(-1).float().cpu().numpy().astype(np.float64)
+            raise RuntimeError(f"step {state.step}: planning from a frame that was not rendered (needs_frame ignored)")
+        return {"robot_state": observation["robot_state"], "pixels": last}, last, fresh
+
+    def _primed(self, state: EpisodeState, batch: dict[str, Any]) -> dict[str, deque[Any]]:
+        """A copy of the episode's queues whose observation queues are full: a new episode's are filled with its
+        first observation, as LeRobot's `select_action` fills them (filling again with it then changes nothing)."""
+        from lerobot.policies.utils import populate_queues
+
+        assert state.queues is not None
+        queues = {key: deque(q, maxlen=q.maxlen) for key, q in state.queues.items()}
+        if any(not q for key, q in queues.items() if key != ACTION_KEY):
+            populate_queues(queues, self.policy._prepare_batch(dict(batch)), exclude_keys=[ACTION_KEY])
+        return queues
 
     def close(self) -> None:
         self.policy = None

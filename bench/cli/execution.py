@@ -33,6 +33,7 @@ class ExecutionOptions:
     max_errors: int | None = None
     episode_timeout: float | None = None
     videos: bool = False  # film every episode (videos/<key>.mp4, frames/<key>.png)
+    envs_per_worker: int = 1  # episodes a worker steps in lockstep, with one batched policy call per step
 
 
 def execution_problem(options: ExecutionOptions) -> str | None:
@@ -41,6 +42,8 @@ def execution_problem(options: ExecutionOptions) -> str | None:
         from tlcbench.bench.registry import UnknownNameError
 
         return str(UnknownNameError("executor", options.executor, EXECUTORS))
+    if options.envs_per_worker < 1:
+        return f"--envs-per-worker must be at least 1, got {options.envs_per_worker}"
     if options.retries < 0:
         return f"--retries must be non-negative, got {options.retries}"
     if options.max_errors is not None and options.max_errors < 0:
@@ -68,10 +71,17 @@ def make_executor(options: ExecutionOptions, spec: RunSpec, policy: Policy, suit
 
     timeout = options.episode_timeout
     if options.executor == "local" and options.workers == 1:
-        inner: Any = InProcessExecutor(Worker(policy, suite, videos=options.videos), episode_timeout=timeout)
+        worker = Worker(policy, suite, videos=options.videos, envs_per_worker=options.envs_per_worker)
+        inner: Any = InProcessExecutor(worker, episode_timeout=timeout)
         return RetryingExecutor(inner, retries=options.retries)
     policy.close()  # each worker process or actor builds its own; this one only answered the validation
-    setup = WorkerSetup(suite=spec.suite, policy=spec.policy, checkpoint=spec.checkpoint, videos=options.videos)
+    setup = WorkerSetup(
+        suite=spec.suite,
+        policy=spec.policy,
+        checkpoint=spec.checkpoint,
+        videos=options.videos,
+        envs_per_worker=options.envs_per_worker,
+    )
     if options.executor == "ray":
         from tlcbench.bench.ray_executor import RayExecutor
 

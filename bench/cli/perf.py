@@ -24,10 +24,10 @@ from tlcbench.bench.cli.options import CheckpointOption, ImageSizeOption, SuiteO
 
 __all__ = ["register"]
 
-SECTIONS = ("observation", "harness", "lazy", "lerobot", "workers")
+SECTIONS = ("observation", "harness", "lazy", "lerobot", "workers", "batch")
 BUDGET_MS = 5.0  # per 224x224 frame, for perturbations that run every step
 # The targets on a 2-core machine.
-TARGETS = {"harness": 1.03, "lerobot": 3.0, "workers": 1.8}
+TARGETS = {"harness": 1.03, "lerobot": 3.0, "workers": 1.8, "batch": 2.0}
 PAPER_CHUNKING = {"n_obs_steps": 2, "horizon": 16, "n_action_steps": 8}
 SMOLVLA_CHUNKING = {"chunk_size": 50, "n_action_steps": 50}
 
@@ -164,7 +164,7 @@ def perf(
     if "harness" in sections:
         results["harness"] = [measure.harness_vs_bare_loop(setup)]
         _print_comparison(console, results["harness"][0])
-    if not {"lazy", "lerobot", "workers"} & set(sections):
+    if not {"lazy", "lerobot", "workers", "batch"} & set(sections):
         return
     with tempfile.TemporaryDirectory(prefix="tlcbench-perf-") as tmp:
         if checkpoint is None:
@@ -198,6 +198,12 @@ def _run_policy_sections(
             comparison.notes["policy"] = label
             results.setdefault("lerobot", []).append(comparison)
             _print_comparison(console, comparison)
+    if "batch" in sections:
+        for label, (name, folder) in policies.items():
+            for comparison in measure.batch_scaling(setup, name, folder):
+                comparison.notes["policy"] = label
+                results.setdefault("batch", []).append(comparison)
+                _print_comparison(console, comparison)
     if "workers" in sections:
         live = build_policy(paper_name, str(paper_checkpoint))  # the identity names its checkpoint's digest
         identity = live.identity
@@ -225,6 +231,16 @@ def _summary(console: Any, results: dict[str, list[Any]]) -> None:
         lines.append(f"2 workers vs 1: x{comparison.ratio:.2f} (target >= x1.8: {verdict}); peak memory per worker "
                      f"{comparison.notes['peak_rss_mb_1_worker']:.0f} MB alone, "
                      f"{comparison.notes['peak_rss_mb_per_worker_of_2']:.0f} MB with 2")  # fmt: skip
+    best: dict[str, Any] = {}
+    for comparison in results.get("batch", []):
+        if comparison.ratio > getattr(best.get(comparison.notes["policy"]), "ratio", 0.0):
+            best[comparison.notes["policy"]] = comparison
+    for policy, comparison in best.items():
+        target = ""
+        if "real size" in policy:
+            target = f" (target >= x2: {'met' if comparison.ratio >= TARGETS['batch'] else 'MISSED'})"
+        lines.append(f"batched inference, {policy}: best {comparison.candidate} x{comparison.ratio:.2f} episodes/hour"
+                     f"{target}; outcomes differing from 1 env: {comparison.notes['outcomes_differing']}")  # fmt: skip
     if lines:
         console.print("\nsummary (medians over repeats):")
         for line in lines:

@@ -196,6 +196,14 @@ def run(
             help="Ray cluster to join: auto or HOST:PORT (default: start a local Ray).", rich_help_panel="Execution"
         ),
     ] = None,
+    envs_per_worker: Annotated[
+        int,
+        typer.Option(
+            help="Episodes each worker steps in lockstep, with one batched policy call for those that plan "
+            "(LeRobot policies with action chunks; 1: one episode at a time).",
+            rich_help_panel="Execution",
+        ),
+    ] = 1,
     gpus_per_worker: Annotated[
         float, typer.Option(help="GPUs per Ray actor (fractions share a GPU).", rich_help_panel="Execution")
     ] = 0.0,
@@ -243,15 +251,15 @@ def run(
         str | None,
         typer.Option(
             help="libero_plus_* suites: variants of these categories only (camera,robot,language,light,background,"
-            "noise,layout).",
-            rich_help_panel="LIBERO-plus variants",
+            "noise,layout); LIBERO-PRO suites: object,position,language,task.",
+            rich_help_panel="Benchmark suites (LIBERO-plus, LIBERO-PRO)",
         ),
     ] = None,
     sample: Annotated[
         int | None,
         typer.Option(
             help="libero_plus_* suites: a deterministic sample of N variants, stratified by suite and category.",
-            rich_help_panel="LIBERO-plus variants",
+            rich_help_panel="Benchmark suites (LIBERO-plus, LIBERO-PRO)",
         ),
     ] = None,
     robot_init: Annotated[
@@ -259,15 +267,16 @@ def run(
         typer.Option(
             help="libero_plus_* suites: official (as LIBERO-plus's eval: only the controller keeps the pose) or "
             "held (the pose really holds) [default: official].",
-            rich_help_panel="LIBERO-plus variants",
+            rich_help_panel="Benchmark suites (LIBERO-plus, LIBERO-PRO)",
         ),
     ] = None,
     prompt: Annotated[
         str | None,
         typer.Option(
             help="libero_plus_* suites: clean (the base instruction; language variants their rewrite) or leaky "
-            "(LIBERO-plus's file-name instruction) [default: clean].",
-            rich_help_panel="LIBERO-plus variants",
+            "(LIBERO-plus's file-name instruction); LIBERO-PRO suites: clean (the BDDL's for _lan and _task) or "
+            "filename (LIBERO's file-name instruction, as LIBERO-PRO's published runs) [default: clean].",
+            rich_help_panel="Benchmark suites (LIBERO-plus, LIBERO-PRO)",
         ),
     ] = None,
     liberoplus_assets: Annotated[
@@ -276,13 +285,15 @@ def run(
             envvar="TLCBENCH_LIBEROPLUS_ASSETS",
             help="libero_plus_* suites: an unzipped copy of LIBERO-plus's assets; enables the light, background "
             "and added-object variants.",
-            rich_help_panel="LIBERO-plus variants",
+            rich_help_panel="Benchmark suites (LIBERO-plus, LIBERO-PRO)",
         ),
     ] = None,
 ) -> None:
     """Run a policy on a suite; re-running the same command resumes where it stopped.
 
     On a libero_plus_* suite a task is an official LIBERO-plus variant: --tasks takes indices of the official list.
+    On a LIBERO-PRO suite (libero_pro, libero_*_{object,swap,lan,task}, libero_object_temp_*) every episode meets
+    the suite's own change; `--episodes 50` is LIBERO-PRO's protocol.
     """
     if grid is not None:
         from tlcbench.bench.perturbing import GRIDS
@@ -297,8 +308,9 @@ def run(
     from tlcbench.bench.cli.execution import ExecutionOptions, execution_problem
 
     options = ExecutionOptions(
-        workers, executor, address, gpus_per_worker, retries, max_errors, episode_timeout, videos=videos
-    )
+        workers, executor, address, gpus_per_worker, retries, max_errors, episode_timeout, videos=videos,
+        envs_per_worker=envs_per_worker,
+    )  # fmt: skip
     if (problem := execution_problem(options)) is not None:
         fail(problem)
     official = OfficialOptions(category, sample, robot_init, prompt, liberoplus_assets)
@@ -307,6 +319,9 @@ def run(
         perturb=perturb, levels=levels, variants=variants, grid=grid, official=official,
     )  # fmt: skip
     plan = plan_run(request, out)
+    if envs_per_worker > 1 and not getattr(plan.policy, "batches", False):
+        plan.policy.close()
+        fail(f"policy '{policy}' acts for one episode at a time: --envs-per-worker needs a LeRobot policy with queues")
     _execute(plan, options)
 
 

@@ -34,6 +34,7 @@ from tlcbench.reports.record_format import has_outcome
 __all__ = [
     "Comparison",
     "PerfSetup",
+    "batch_scaling",
     "harness_vs_bare_loop",
     "lazy_vs_eager",
     "observation_costs",
@@ -346,6 +347,52 @@ def workers_scaling(setup: PerfSetup, name: str, checkpoint: Path | None, identi
         higher_is_better=True,
         notes={"peak_rss_mb_1_worker": peaks[1], "peak_rss_mb_per_worker_of_2": peaks[2], "episodes_per_worker": 4},
     )  # fmt: skip
+
+
+# -- batched inference: episodes in lockstep --
+
+
+def batch_scaling(
+    setup: PerfSetup, name: str, checkpoint: Path, envs: tuple[int, ...] = (1, 2, 4, 8)
+) -> list[Comparison]:
+    """Episodes per hour of one in-process worker stepping K episodes in lockstep (one batched policy call per
+    step), for each K against K = 1, and how many outcomes (success, steps) differ from K = 1's.
+
+    Every K runs the same max(envs) episodes (init states 0..max-1) on one policy; each K keeps its worker, whose
+    envs are built and reset once before the first timing, so the rates are steady-state ones.
+    """
+    from tlcbench.bench.executors import InProcessExecutor, Worker, build_policy
+
+    policy = build_policy(name, str(checkpoint))
+    suite = SUITES.get(setup.suite)
+    specs = setup.specs(policy.identity, episodes=max(envs))
+    workers = {k: Worker(policy, suite, envs_per_worker=k) for k in envs}
+    outcomes: dict[int, dict[str, tuple[bool, int]]] = {}
+    rates: dict[int, list[float]] = {k: [] for k in envs}
+    try:
+        for worker in workers.values():
+            worker.warm(specs[0])
+        for r in range(setup.repeats):
+            for k in envs if r % 2 == 0 else tuple(reversed(envs)):  # alternate the order, as `_alternate` does
+                start = time.perf_counter()
+                records = list(InProcessExecutor(workers[k]).run(specs))
+                rates[k].append(len(records) / (time.perf_counter() - start) * 3600)
+                outcomes[k] = {rec["key"]: (bool(rec["success"]), int(rec["steps"])) for rec in records}
+    finally:
+        for worker in workers.values():
+            worker.drop_env()
+        policy.close()
+    base = outcomes[envs[0]]
+    comparisons = []
+    for k in envs[1:]:
+        differing = sum(outcomes[k][key] != outcome for key, outcome in base.items())
+        notes = {"episodes": len(specs), "outcomes_differing": differing}
+        comparison = Comparison(
+            f"{k} episodes in lockstep vs 1", f"{envs[0]} env", f"{k} envs", tuple(rates[envs[0]]), tuple(rates[k]),
+            unit="episodes/hour", higher_is_better=True, notes=notes,
+        )  # fmt: skip
+        comparisons.append(comparison)
+    return comparisons
 
 
 # -- observation perturbations --

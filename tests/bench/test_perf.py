@@ -38,10 +38,21 @@ def test_perf_compares_the_harness_and_lazy_rendering_on_real_episodes(tmp_path:
     assert not list(tmp_path.iterdir())  # the offline policies live in a temporary folder, gone afterwards
 
 
+def test_perf_measures_batched_inference_for_every_k_and_counts_differing_outcomes(tmp_path: Path) -> None:
+    done = _run("--only", "batch", "--max-steps", "8", "--repeats", "1", "--size", "64", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    out = done.stdout
+    for k in (2, 4, 8):
+        assert f"{k} episodes in lockstep vs 1" in out
+    # The tiny policies batch without changing an outcome (8 episodes each).
+    assert out.count("outcomes_differing=0") == 6 and "episodes=8" in out
+    assert "batched inference, Multitask DiT, tiny" in out.split("summary")[1]
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--only", "lazy,speed"], "valid: all or observation, harness, lazy, lerobot, workers"),
+        (["--only", "lazy,speed"], "valid: all or observation, harness, lazy, lerobot, workers, batch"),
         (["--size", "70"], "multiple of 16"),
         (["--repeats", "0"], "--repeats must be at least 1"),
         (["--checkpoint", "somewhere"], "--checkpoint goes with --policy"),

@@ -1,0 +1,114 @@
+"""Batched planning over episodes: LeRobot's per-episode queues merged into one batch, and noise per episode.
+
+A LeRobot policy keeps one episode's history in `policy._queues` (observation deques of `n_obs_steps`, the action
+queue of a chunk) and plans when its action queue is empty. To plan for several episodes in one call, each episode
+keeps its own queues; those of the episodes that need a plan are merged row by row, `select_action` runs once on
+the merged batch, and the queues are split back (`merged_queues`, `split_queues`; LeRobot 0.6.1's layout: a dict
+of deques of (batch, ...) tensors).
+
+Sampling noise (the diffusion and flow-matching draws) comes from each episode's own torch generator, row by row
+(`episode_noise`), so an episode's actions do not depend on which episodes shared its batch::
+
+    with episode_noise([generator_a, generator_b]):
+        actions = policy.select_action(batch_of_two)   # row 0 drawn from generator_a, row 1 from generator_b
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections import deque
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+__all__ = ["episode_noise", "merged_batch", "merged_queues", "split_queues"]
+
+
+@contextlib.contextmanager
+def episode_noise(generators: Sequence[Any]) -> Iterator[None]:
+    """Inside: `torch.randn`, `torch.randn_like` and `torch.normal(mean, std, size)` without a generator draw a
+    tensor whose leading dimension is the batch (len(generators)) row by row, row i from `generators[i]`.
+
+    Every other call (another leading dimension, an explicit generator) is left as it is. The generators live on
+    the CPU, so rows are the same on any device (each row is moved to the device asked for).
+    """
+    import torch
+
+    batch = len(generators)
+    randn, randn_like, normal = torch.randn, torch.randn_like, torch.normal
+
+    def rows(shape: Sequence[int], dtype: Any, device: Any) -> Any:
+        drawn = [randn(tuple(shape[1:]), generator=g, dtype=dtype or torch.get_default_dtype()) for g in generators]
+        return torch.stack(drawn).to(device if device is not None else "cpu")
+
+    def our_randn(*size: Any, generator: Any = None, dtype: Any = None, device: Any = None, **kwargs: Any) -> Any:
+        if "size" in kwargs:  # torch.randn(size=(...)), as Multitask DiT's sampler calls it
+            size = (kwargs.pop("size"),)
+        shape = tuple(size[0]) if len(size) == 1 and isinstance(size[0], (tuple, list, torch.Size)) else size
+        if generator is None and len(shape) >= 1 and shape[0] == batch and not kwargs.get("out"):
+            return rows(shape, dtype, device)
+        return randn(*size, generator=generator, dtype=dtype, device=device, **kwargs)
+
+    def our_randn_like(tensor: Any, **kwargs: Any) -> Any:
+        if tensor.dim() >= 1 and tensor.shape[0] == batch and "generator" not in kwargs:
+            return rows(tensor.shape, kwargs.get("dtype", tensor.dtype), kwargs.get("device", tensor.device))
+        return randn_like(tensor, **kwargs)
+
+    def our_normal(*args: Any, **kwargs: Any) -> Any:
+        size = kwargs.get("size")
+        plain = kwargs.get("mean", args[0] if args else None) == 0.0 and kwargs.get("std", 1.0) == 1.0
+        if size is not None and plain and kwargs.get("generator") is None and len(size) >= 1 and size[0] == batch:
+            return rows(size, kwargs.get("dtype"), kwargs.get("device"))
+        return normal(*args, **kwargs)
+
+    torch.randn, torch.randn_like, torch.normal = our_randn, our_randn_like, our_normal
+    try:
+        yield
+    finally:
+        torch.randn, torch.randn_like, torch.normal = randn, randn_like, normal
+
+
+def merged_queues(queues: Sequence[dict[str, deque[Any]]]) -> dict[str, deque[Any]]:
+    """One queue dict whose entries concatenate those of `queues` along the batch dimension, in order.
+
+    Every key must hold deques of the same length in every episode (a queue filled up to its length, or empty).
+    """
+    import torch
+
+    merged: dict[str, deque[Any]] = {}
+    for key, first in queues[0].items():
+        lengths = {len(q[key]) for q in queues}
+        if len(lengths) != 1:
+            raise ValueError(f"queue '{key}' has different lengths across episodes: {sorted(lengths)}")
+        entries = [torch.cat([q[key][i] for q in queues]) for i in range(len(first))]
+        merged[key] = deque(entries, maxlen=first.maxlen)
+    return merged
+
+
+def split_queues(merged: dict[str, deque[Any]], queues: Sequence[dict[str, deque[Any]]]) -> None:
+    """Put row i of every entry of `merged` back into `queues[i]` (each episode's own deques, replaced)."""
+    for key, entries in merged.items():
+        for i, own in enumerate(queues):
+            own[key] = deque((entry[i : i + 1] for entry in entries), maxlen=entries.maxlen)
+
+
+def merged_batch(batches: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One preprocessed batch from several of one row each: tensors concatenated along the batch dimension (token
+    ids and their attention masks right-padded to the longest, padding masked out), lists joined, the rest (the
+    same in every batch: flags, rewards of the env step) taken from the first."""
+    import torch
+
+    merged: dict[str, Any] = {}
+    for key, first in batches[0].items():
+        values = [b[key] for b in batches]
+        if isinstance(first, torch.Tensor):
+            width = max(v.shape[1] for v in values) if first.dim() > 1 else None
+            if width is not None and any(v.shape[1] != width for v in values):
+                if not key.startswith("observation.language."):
+                    raise ValueError(f"'{key}' has different shapes across episodes: cannot batch them")
+                values = [torch.nn.functional.pad(v, (0, width - v.shape[1])) for v in values]  # 0 / False: masked
+            merged[key] = torch.cat(values)
+        elif isinstance(first, list):
+            merged[key] = [item for v in values for item in v]
+        else:
+            merged[key] = first
+    return merged
