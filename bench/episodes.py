@@ -244,6 +244,32 @@ class RunSpec:
                 selected.append(tasks[task_id])
         return selected
 
+    def episode(
+        self,
+        task: TaskInfo,
+        init_state: int,
+        perturbation: PerturbationSpec,
+        suite: Suite,
+        policy: PolicyIdentity,
+        official: Mapping[str, Any] | None = None,
+    ) -> EpisodeSpec:
+        """The episode of this run on `task` at `init_state` under `perturbation` (its step limit: the run's or
+        the suite's own for the task's part)."""
+        max_steps = self.max_steps if self.max_steps is not None else suite.max_steps(task.suite)
+        return EpisodeSpec(
+            suite=task.suite,
+            task_id=task.task_id,
+            task_name=task.name,
+            instruction=task.instruction,
+            init_state=init_state,
+            perturbation=perturbation,
+            seed=self.seed,
+            max_steps=max_steps,
+            policy=policy,
+            image_size=self.image_size,
+            official=official,
+        )
+
     def expand(self, suite: Suite, policy: PolicyIdentity) -> list[EpisodeSpec]:
         """Every episode of the run, in a deterministic order: suite part, task (as selected), init state,
         perturbation cell. On an official-variant suite: one episode per selected variant (`expand_official`)."""
@@ -259,18 +285,7 @@ class RunSpec:
             return protocol
         cells = self.perturbation_cells()
         return [
-            EpisodeSpec(
-                suite=task.suite,
-                task_id=task.task_id,
-                task_name=task.name,
-                instruction=task.instruction,
-                init_state=init_state,
-                perturbation=cell,
-                seed=self.seed,
-                max_steps=self.max_steps if self.max_steps is not None else suite.max_steps(task.suite),
-                policy=policy,
-                image_size=self.image_size,
-            )
+            self.episode(task, init_state, cell, suite, policy)
             for task in self.selected_tasks(suite)
             for init_state in range(self.episodes)
             for cell in cells

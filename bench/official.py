@@ -13,7 +13,7 @@ its compiled scene for all of them::
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from tlcbench.bench.episodes import NO_PERTURBATION, EpisodeSpec, PerturbationSpec, RunSpec
@@ -130,25 +130,12 @@ def expand_protocol(spec: RunSpec, suite: Any, policy: PolicyIdentity) -> list[E
             continue
         base = suite.base_task(task.suite, task.task_id)
         max_steps = spec.max_steps if spec.max_steps is not None else suite.max_steps(task.suite)
+        # The base task's unperturbed episode at the same step limit (the base suite's part has another).
+        paired = replace(spec, max_steps=max_steps)
         for init_state in range(spec.episodes):
-            unperturbed = EpisodeSpec(
-                base.suite, base.task_id, base.name, base.instruction, init_state, NO_PERTURBATION, spec.seed,
-                max_steps, policy, spec.image_size,
-            )  # fmt: skip
+            unperturbed = paired.episode(base, init_state, NO_PERTURBATION, suite, policy)
             fields = suite.protocol_fields(task.suite, task.task_id, init_state, prompt)
-            episodes.append(
-                EpisodeSpec(
-                    suite=task.suite,
-                    task_id=task.task_id,
-                    task_name=task.name,
-                    instruction=task.instruction,
-                    init_state=init_state,
-                    perturbation=PerturbationSpec(group=group, name=name, level=level, params=params),
-                    seed=spec.seed,
-                    max_steps=max_steps,
-                    policy=policy,
-                    image_size=spec.image_size,
-                    official=fields | {"max_steps": max_steps, "base_variant": unperturbed.variant},
-                )
-            )
+            fields |= {"max_steps": max_steps, "base_variant": unperturbed.variant}
+            perturbation = PerturbationSpec(group=group, name=name, level=level, params=params)
+            episodes.append(paired.episode(task, init_state, perturbation, suite, policy, fields))
     return episodes

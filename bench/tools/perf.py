@@ -358,29 +358,30 @@ def batch_scaling(
     """Episodes per hour of one in-process worker stepping K episodes in lockstep (one batched policy call per
     step), for each K against K = 1, and how many outcomes (success, steps) differ from K = 1's.
 
-    Every K runs the same max(envs) episodes (init states 0..max-1) on one policy; each K keeps its worker, whose
-    envs are built and reset once before the first timing, so the rates are steady-state ones.
+    Every K runs the same max(envs) episodes (init states 0..max-1) on one policy. Before each timing the K envs
+    are built and reset (untimed), so the rates are steady-state ones; they are closed after it, since every env
+    holds its own compiled LIBERO scene (about 1 GB each here).
     """
     from tlcbench.bench.executors import InProcessExecutor, Worker, build_policy
 
     policy = build_policy(name, str(checkpoint))
     suite = SUITES.get(setup.suite)
     specs = setup.specs(policy.identity, episodes=max(envs))
-    workers = {k: Worker(policy, suite, envs_per_worker=k) for k in envs}
     outcomes: dict[int, dict[str, tuple[bool, int]]] = {}
     rates: dict[int, list[float]] = {k: [] for k in envs}
     try:
-        for worker in workers.values():
-            worker.warm(specs[0])
         for r in range(setup.repeats):
             for k in envs if r % 2 == 0 else tuple(reversed(envs)):  # alternate the order, as `_alternate` does
-                start = time.perf_counter()
-                records = list(InProcessExecutor(workers[k]).run(specs))
-                rates[k].append(len(records) / (time.perf_counter() - start) * 3600)
+                worker = Worker(policy, suite, envs_per_worker=k)
+                try:
+                    worker.warm(specs[0])
+                    start = time.perf_counter()
+                    records = list(InProcessExecutor(worker).run(specs))
+                    rates[k].append(len(records) / (time.perf_counter() - start) * 3600)
+                finally:
+                    worker.drop_env()
                 outcomes[k] = {rec["key"]: (bool(rec["success"]), int(rec["steps"])) for rec in records}
     finally:
-        for worker in workers.values():
-            worker.drop_env()
         policy.close()
     base = outcomes[envs[0]]
     comparisons = []
