@@ -184,8 +184,8 @@ class LiberoTaskEnv(gym.Env):
         self._reset_inner(hard)
         if hard or fresh:
             self._adopt_new_model()
-        # The gripper integrates its commands into `current_action`, which survives every reset (hard ones too):
-        # without this an episode would start from where the previous one left the gripper.
+        # The gripper integrates its commands into `current_action`, which a soft reset keeps (a hard reset builds a
+        # new robot, at zero): without this an episode would start from where the previous one left the gripper.
         for robot in self._env.env.robots:
             robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         self._env.set_init_state(self._load_init_states()[init_state])

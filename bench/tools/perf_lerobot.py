@@ -23,6 +23,10 @@ call only, with one that asks the suite; apart from the progress-bar switch belo
 patched. The vector env is wrapped in a
 pass-through that only counts `step` calls (LeRobot's results don't report steps).
 
+A caller may look inside the run: `before_eval(vec_env, policy)` is called once the env, its simulator and the
+policy are built, just before `eval_policy` starts (tests/bench/test_lerobot_parity.py wraps the policy's
+`select_action` there to see what LeRobot's loop feeds it).
+
 Quiet: LeRobot's info logs, transformers' load reports and LeRobot's stdout chatter while building are held back;
 warnings and errors are not. LeRobot's tqdm progress bars are turned off the way lerobot_eval does under SLURM
 (its `inside_slurm` check answers yes for the duration of the call; nothing else reads it).
@@ -34,7 +38,7 @@ import contextlib
 import io
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -63,6 +67,7 @@ class LerobotEvalResult:
     successes: int
     steps: int  # env steps taken over all episodes (settle steps excluded)
     wall_s: float  # wall time of lerobot's eval loop for these episodes (env build excluded)
+    episode_success: tuple[bool, ...] = ()  # LeRobot's verdict on each episode, in episode order
 
 
 @contextlib.contextmanager
@@ -134,12 +139,14 @@ def lerobot_eval_episodes(
     image_size: int,
     seed: int = 0,
     device: str = "cpu",
+    before_eval: Callable[[Any, Any], None] | None = None,
 ) -> LerobotEvalResult:
     """Run `n_episodes` of LeRobot's `eval_policy` with the policy in `checkpoint` on `suite` task `task_id`.
 
     `checkpoint` is a LeRobot `pretrained_model` folder (of type multi_task_dit, smolvla, tlc_dit, ...);
     `episode_length` is the step limit per episode and `image_size` the side of both cameras' square images.
     A missing or incomplete folder raises (FileNotFoundError, CheckpointError) before anything is built.
+    `before_eval(vec_env, policy)` runs once everything is built, just before the episodes (off the clock).
     """
     checkpoint = Path(checkpoint).expanduser()
     if not checkpoint.exists():
@@ -197,6 +204,8 @@ def lerobot_eval_episodes(
                 # LiberoEnv builds its simulator on the first reset: build it now, off the clock. The first reset
                 # then does exactly what it would have done after building it itself.
                 vec_env.call("_ensure_env")
+                if before_eval is not None:
+                    before_eval(vec_env, policy)
 
                 amp = torch.autocast(device_type=torch_device.type) if policy_cfg.use_amp else contextlib.nullcontext()
                 start = time.perf_counter()
@@ -225,4 +234,5 @@ def lerobot_eval_episodes(
         successes=sum(bool(episode["success"]) for episode in per_episode),
         steps=vec_env.steps,
         wall_s=wall_s,
+        episode_success=tuple(bool(episode["success"]) for episode in per_episode),
     )
