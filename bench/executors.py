@@ -128,7 +128,8 @@ class Worker:
     ) -> Iterator[dict[str, Any]]:
         """The records of `specs`, `envs_per_worker` of them in lockstep, each as it ends (in finishing order).
 
-        An episode over `episode_timeout` seconds (polled every step) ends as a timeout error record;
+        An episode over `episode_timeout` seconds of its own time (polled every step; the steps of the episodes it
+        shares the worker with are not its time) ends as a timeout error record;
         EpisodeInterrupted is raised when `should_stop` answers True (the episodes in progress are abandoned).
         """
         pending = iter(specs)
@@ -146,7 +147,7 @@ class Worker:
             lambda spec: self.suite.tasks(spec.suite)[spec.task_id],
             self.envs_per_worker,
             should_stop,
-            deadline_of=None if timeout is None else lambda _: time.monotonic() + timeout,
+            episode_timeout=timeout,
             timeout_record=lambda spec: error_record(spec, timeout_message(timeout or 0.0)),
             film=self.videos,
         ):

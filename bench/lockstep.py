@@ -10,8 +10,9 @@ not see the difference::
         ...
 
 A policy exception in a batched call is retried slot by slot, so it ends only the episode(s) whose own call
-raises; a non-finite action ends only its own episode. `deadline_of(spec)` gives an episode's time limit: over
-it, the episode ends as `timeout_record(spec)` and its slot moves on.
+raises; a non-finite action ends only its own episode. An episode over `episode_timeout` seconds of its own time
+(building its env, its resets and steps, its share of the batched calls: not the steps of its chunk-mates, which
+it waits for) ends as `timeout_record(spec)` and its slot moves on, as one over its time does at K = 1.
 """
 
 from __future__ import annotations
@@ -48,7 +49,10 @@ class BatchPolicy(Protocol):
 class _Slot:
     run: EpisodeRun
     state: Any
-    deadline: float
+    build_s: float  # building the episode's env: on its clock (as at K = 1), though neither sim_s nor policy_s
+
+    def own_s(self) -> float:
+        return self.build_s + self.run.sim_s + self.run.policy_s
 
 
 def _never() -> bool:
@@ -63,7 +67,7 @@ def run_lockstep(
     slots: int,
     should_stop: Callable[[], bool] | None = None,
     *,
-    deadline_of: Callable[[EpisodeSpec], float] | None = None,
+    episode_timeout: float | None = None,
     timeout_record: Callable[[EpisodeSpec], dict[str, Any]] | None = None,
     film: bool = False,
 ) -> Iterator[tuple[int, dict[str, Any], bool]]:
@@ -75,10 +79,12 @@ def run_lockstep(
     live: dict[int, _Slot] = {}
     finished: list[tuple[int, dict[str, Any], bool]] = []
     clock = time.perf_counter
+    limit = float("inf") if episode_timeout is None else episode_timeout
 
     def start(slot: int) -> None:
         """Fill `slot` with the next episode that starts (episodes that fail to start end at once, in `finished`)."""
         while (spec := next_spec()) is not None:
+            t0 = clock()
             try:
                 run = EpisodeRun(env_for(slot, spec), spec, film=film)
                 task = task_of(spec)
@@ -87,6 +93,7 @@ def run_lockstep(
                 run.fail(exc)
                 finished.append((slot, run.finish(), False))
                 continue
+            build_s = clock() - t0
             t0 = clock()
             try:
                 state = policy.begin_episode(run.policy_seed, task)
@@ -102,8 +109,7 @@ def run_lockstep(
             if run.done:
                 finished.append((slot, run.finish(), False))
                 continue
-            deadline = deadline_of(spec) if deadline_of is not None else float("inf")
-            live[slot] = _Slot(run, state, deadline)
+            live[slot] = _Slot(run, state, build_s)
             return
 
     while True:
@@ -119,10 +125,9 @@ def run_lockstep(
             continue
         if not live:
             return
-        now = time.monotonic()
-        for slot in [s for s, held in live.items() if now > held.deadline]:
+        for slot in [s for s, held in live.items() if held.own_s() > limit]:
             spec = live.pop(slot).run.spec
-            assert timeout_record is not None, "a deadline needs a timeout record"
+            assert timeout_record is not None, "a timeout needs a timeout record"
             finished.append((slot, timeout_record(spec), False))
         if not live:
             continue

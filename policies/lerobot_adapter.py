@@ -217,12 +217,26 @@ class LeRobotPolicy:
         """The next action of each episode; the episodes at a chunk boundary are planned in one batched call.
 
         Each row's noise comes from its episode's generator, so an episode's actions do not depend on its batch.
-        The states change only once every action is there (a caller may retry the episodes one by one).
+        The states change only once every action is there, their generators included (a caller may retry the
+        episodes one by one).
         """
-        import torch
-
         if len(states) > 1 and not self.batches:
             raise ValueError(f"policy '{self.name}' plans one episode at a time (its LeRobot type keeps no queues)")
+        noise = [s.generator.get_state() for s in states]
+        try:
+            return self._act_batch(states, observations, instructions)
+        except BaseException:
+            # A call that raised after drawing noise (out of memory midway) must not shift a retry's draws.
+            for state, drawn in zip(states, noise, strict=True):
+                state.generator.set_state(drawn)
+            raise
+
+    def _act_batch(
+        self, states: Sequence[EpisodeState], observations: Sequence[dict[str, Any]], instructions: Sequence[str]
+    ) -> list[np.ndarray]:
+        """`act_batch`, which may leave the generators advanced when it raises."""
+        import torch
+
         seen = [self._frames(s, o) for s, o in zip(states, observations, strict=True)]
         inputs = [
             self.preprocessor(libero_to_lerobot(visible, instruction, self._env_preprocessor))

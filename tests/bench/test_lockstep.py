@@ -4,6 +4,7 @@ time, whatever shares a batch; a failure ends only its own episode; refused wher
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -13,9 +14,11 @@ from cli_helpers import run_tlcbench
 
 from tlcbench.bench.episodes import RunSpec
 from tlcbench.bench.executors import InProcessExecutor, Worker
+from tlcbench.bench.faults import RetryingExecutor, is_infrastructure_error
 from tlcbench.bench.registry import POLICIES, SUITES
 from tlcbench.bench.suites.libero import NOOP_ACTION
 from tlcbench.policies.tiny import TinyEncoders, save_untrained, tiny_settings
+from tlcbench.reports.record_format import TIMING_FIELDS
 
 STEPS = 20
 CHUNKING = {
@@ -148,3 +151,128 @@ def test_envs_per_worker_through_the_cli_with_a_pool_and_refused_where_a_policy_
     assert done.returncode == 2 and "--envs-per-worker" in done.stderr and not out.exists(), done.stderr
     done = run_tlcbench(*common, "--envs-per-worker", "0", "--out", str(out))
     assert done.returncode == 2 and "--envs-per-worker must be at least 1" in done.stderr
+
+
+# -- Faults inside a lockstep chunk: each episode's record is the one it gets at K = 1 --
+
+
+class _Spied:
+    """A real tiny policy that notes each episode's actions (by instruction: one episode per task) and raises a
+    policy error for the episode of `faulty` once it has taken `after` steps. `reset`/`act` are the K = 1 path."""
+
+    def __init__(self, policy: Any, faulty: str, after: int) -> None:
+        self.policy, self.faulty, self.after = policy, faulty, after
+        self.actions: dict[str, list[np.ndarray]] = {}
+        self._state: Any = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.policy, name)
+
+    def reset(self, seed: Any, task: Any) -> None:
+        self._state = self.begin_episode(seed, task)
+
+    def act(self, observation: dict, instruction: str) -> np.ndarray:
+        return self.act_batch([self._state], [observation], [instruction])[0]
+
+    def act_batch(self, states: list, observations: list, instructions: list) -> list[np.ndarray]:
+        if any(i == self.faulty and s.step >= self.after for s, i in zip(states, instructions, strict=True)):
+            raise RuntimeError("policy fault on purpose")
+        actions = self.policy.act_batch(states, observations, instructions)
+        for instruction, action in zip(instructions, actions, strict=True):
+            self.actions.setdefault(instruction, []).append(action)
+        return actions
+
+
+def _outcome(record: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in record.items() if k not in TIMING_FIELDS}
+
+
+@pytest.mark.slow
+def test_a_raising_batched_call_gives_every_episode_its_record_and_actions_of_one_at_a_time(
+    tiny_encoders: TinyEncoders,
+) -> None:
+    """The first batched plan fails midway (as out of memory at batch size 3 would, after the noise is drawn): the
+    episodes, planned alone, get the actions they get at K = 1. One episode's own exception ends it alone, as the
+    policy error it is at K = 1 (never retried)."""
+    inner = _policy("multi_task_dit", tiny_encoders)
+    specs = _episodes(inner, (0, 1, 2), 1, tiny_encoders.image_size)
+    faulty = specs[1].instruction
+    failed_batches = []
+
+    def out_of_memory_once(_module: Any, args: tuple) -> None:
+        if args[0].shape[0] > 1 and not failed_batches:
+            failed_batches.append(args[0].shape[0])
+            raise RuntimeError("CUDA out of memory (on purpose)")
+
+    inner.policy.noise_predictor.register_forward_pre_hook(out_of_memory_once)
+    by_k, actions = {}, {}
+    for k in (1, 3):
+        policy = _Spied(inner, faulty, after=9)  # raises in the second chunk, after one batched plan
+        worker = Worker(policy, SUITE, envs_per_worker=k)  # type: ignore[arg-type]
+        by_k[k] = {r["key"]: _outcome(r) for r in RetryingExecutor(InProcessExecutor(worker), retries=1).run(specs)}
+        worker.drop_env()
+        actions[k] = policy.actions
+    assert failed_batches == [3]  # the batched path failed once, at K = 3 only
+    assert by_k[3] == by_k[1]
+    outcomes = [(by_k[3][s.key]["status"], by_k[3][s.key]["error"], by_k[3][s.key]["steps"]) for s in specs]
+    error = "policy: RuntimeError: policy fault on purpose"
+    assert outcomes == [("ok", None, STEPS), ("error", error, 9), ("ok", None, STEPS)]
+    assert [by_k[3][s.key]["retries"] for s in specs] == [0, 0, 0]
+    for spec in specs:
+        alone, together = np.array(actions[1][spec.instruction]), np.array(actions[3][spec.instruction])
+        assert alone.shape == together.shape == (9 if spec is specs[1] else STEPS, 7)
+        np.testing.assert_allclose(together, alone, rtol=0, atol=1e-5)
+
+
+class _SlowAfterReset:
+    """An env that steps `seconds` slower after a reset to init state `slow_init` (one episode's own slowness)."""
+
+    def __init__(self, env: Any, slow_init: int, seconds: float) -> None:
+        self.env, self.slow_init, self.seconds = env, slow_init, seconds
+        self.slow = False
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.env, name)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        self.slow = (options or {}).get("init_state") == self.slow_init
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+        if self.slow:
+            time.sleep(self.seconds)
+        return self.env.step(action)
+
+
+class _SlowSuite:
+    """libero_object whose envs are `_SlowAfterReset`."""
+
+    def __init__(self, slow_init: int, seconds: float) -> None:
+        self.slow_init, self.seconds = slow_init, seconds
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(SUITE, name)
+
+    def make_env(self, part: str, task_id: int, **kwargs: Any) -> Any:
+        return _SlowAfterReset(SUITE.make_env(part, task_id, **kwargs), self.slow_init, self.seconds)
+
+
+@pytest.mark.slow
+def test_an_episode_over_its_timeout_in_a_chunk_ends_as_at_k1_and_its_chunk_mates_run_on(
+    tiny_encoders: TinyEncoders,
+) -> None:
+    """One episode steps 0.75 s slower (20 steps: 15 s); the timeout, 8 s, is well above the others' own time (~2 s).
+    Its chunk-mates wait for its steps, but that time is not theirs: they end as at K = 1."""
+    policy = _policy("multi_task_dit", tiny_encoders)
+    specs = _episodes(policy, (0,), 3, tiny_encoders.image_size)  # init states 0, 1, 2; the last one is slow
+    by_k = {}
+    for k in (1, 3):
+        worker = Worker(policy, _SlowSuite(slow_init=2, seconds=0.75), envs_per_worker=k)
+        worker.warm(specs[0])  # env builds out of the clocks, which at K = 1 include them
+        by_k[k] = {r["key"]: _outcome(r) for r in InProcessExecutor(worker, episode_timeout=8).run(specs)}
+        worker.drop_env()
+    assert by_k[3] == by_k[1]
+    slow = by_k[3][specs[2].key]
+    assert (slow["status"], slow["steps"]) == ("error", 0) and slow["error"].startswith("timeout: ")
+    assert is_infrastructure_error(slow)  # retried under --retries, as at K = 1
+    assert [(by_k[3][s.key]["status"], by_k[3][s.key]["steps"]) for s in specs[:2]] == [("ok", STEPS)] * 2

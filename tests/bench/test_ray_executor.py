@@ -23,6 +23,7 @@ from tlcbench.bench.ray_executor import RayExecutor
 from tlcbench.bench.registry import SUITES
 from tlcbench.policies.base import PolicyIdentity
 from tlcbench.policies.baselines import RandomPolicy
+from tlcbench.policies.tiny import TinyEncoders, save_untrained
 from tlcbench.reports.record_format import TIMING_FIELDS
 
 pytestmark = pytest.mark.slow
@@ -103,9 +104,14 @@ def test_a_dead_actor_is_an_error_record_then_retried_on_a_fresh_actor(ray_clust
 
 
 def _local_then_resumed_on_ray(
-    ray_cluster: dict[str, Any], tmp_path: Path, args: list[str], kept: int
+    ray_cluster: dict[str, Any],
+    tmp_path: Path,
+    args: list[str],
+    kept: int,
+    on_ray: tuple[str, ...] = ("--workers", "2"),
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """The records of a local run, and of the same run resumed on Ray after only its first `kept` were stored."""
+    """The records of a local run, and of the same run resumed on Ray (`on_ray`: its options there) after only its
+    first `kept` were stored."""
     env = {**os.environ, **RAY_ENV, "MUJOCO_GL": "egl"}
 
     def run(out: Path, *extra: str) -> list[dict[str, Any]]:
@@ -120,12 +126,29 @@ def _local_then_resumed_on_ray(
     shutil.copytree(tmp_path / "local", resumed)
     lines = (resumed / "episodes.jsonl").read_text().splitlines(keepends=True)
     (resumed / "episodes.jsonl").write_text("".join(lines[:kept]))  # as if the driver was killed then
-    return local, run(resumed, "--executor", "ray", "--address", ray_cluster["address"], "--workers", "2")
+    return local, run(resumed, "--executor", "ray", "--address", ray_cluster["address"], *on_ray)
 
 
 def test_a_local_run_resumes_on_ray_to_the_same_records(ray_cluster: dict[str, Any], tmp_path: Path) -> None:
     args = ["run", "--policy", "random", "--suite", SUITE, "--tasks", "0", "--episodes", "2", "--max-steps", "5"]
     local, resumed = _local_then_resumed_on_ray(ray_cluster, tmp_path, args, kept=1)
+    assert by_key(resumed) == by_key(local)
+
+
+def test_lockstep_chunks_on_a_ray_actor_resume_a_local_run_to_the_same_records(
+    ray_cluster: dict[str, Any], tmp_path: Path, tiny_encoders: TinyEncoders
+) -> None:
+    """`--envs-per-worker 2` on one actor: the 4 episodes left run in two chunks of two in lockstep, with batched
+    calls of the tiny Multitask DiT, and give the records the local run (one at a time) gave."""
+    # `run` renders 224x224: the tiny policy resizes to its encoders' size.
+    size = (tiny_encoders.image_size, tiny_encoders.image_size)
+    folder = save_untrained("multi_task_dit", tmp_path / "ckpt", tiny_encoders, image_resize_shape=size,
+                            n_obs_steps=2, horizon=16, n_action_steps=8)  # fmt: skip
+    args = ["run", "--policy", "multi_task_dit", "--checkpoint", str(folder), "--suite", SUITE, "--tasks", "0",
+            "--episodes", "5", "--max-steps", "12"]  # fmt: skip
+    on_ray = ("--workers", "1", "--envs-per-worker", "2")
+    local, resumed = _local_then_resumed_on_ray(ray_cluster, tmp_path, args, kept=1, on_ray=on_ray)
+    assert [(r["status"], r["steps"]) for r in resumed] == [("ok", 12)] * 5
     assert by_key(resumed) == by_key(local)
 
 
