@@ -4,6 +4,7 @@
     listing.py    tlcbench list suites|policies|perturbations|variants
     reports.py    tlcbench table | plot | report | maps
     policies.py   tlcbench policies info | record
+    reproduce.py  tlcbench reproduce RECIPE (train, evaluate, tabulate: bench/tools/reproduce.py)
     gallery.py    tlcbench gallery
     perf.py       tlcbench perf
     check.py      tlcbench check
@@ -24,7 +25,7 @@ from typing import Annotated
 
 import typer
 
-from tlcbench.bench.cli import check, gallery, listing, perf, policies, reports, run
+from tlcbench.bench.cli import check, gallery, listing, perf, policies, reports, reproduce, run
 
 __all__ = ["app", "main"]
 
@@ -53,7 +54,7 @@ def _options(
     """Robustness benchmark for language-conditioned robot manipulation policies (LIBERO)."""
 
 
-for _group in (run, listing, reports, policies, perf, gallery, check):  # the order of `tlcbench --help`
+for _group in (run, listing, reports, policies, reproduce, perf, gallery, check):  # the order of `tlcbench --help`
     _group.register(app)
 
 

@@ -1,0 +1,71 @@
+"""`tlcbench reproduce RECIPE`: train, evaluate and tabulate a recipe, one resumable stage at a time.
+
+    tlcbench reproduce smoke                 # everything runs here, in a few minutes
+    tlcbench reproduce paper --dry-run       # the stages and their commands, nothing started
+
+The recipe is checked whole before the first stage (`bench.tools.recipes`); the stages (`bench.tools.reproduce`)
+are real processes (`tlcbench record`, `lerobot-train`, `tlcbench run`); a second run skips what is complete and
+takes up what is not. The tables end up printed and in `OUT/tables/` (markdown and CSV).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from tlcbench.bench.cli.options import fail
+
+__all__ = ["register"]
+
+STAGE_FAILED = 1
+
+
+def reproduce(
+    recipe: Annotated[str, typer.Argument(help="A recipe: paper, smoke or a TOML file.", show_default=False)],
+    out: Annotated[Path | None, typer.Option(help="Output folder (default: runs/reproduce/<recipe>).")] = None,
+    dry_run: Annotated[bool, typer.Option(help="Print the stages and their commands; start nothing.")] = False,
+) -> None:
+    """Train, evaluate and tabulate a recipe (the paper's Tables 2 and 3); re-running resumes where it stopped."""
+    import shlex
+
+    from tlcbench.bench.tools.recipes import RecipeError, load_recipe
+    from tlcbench.bench.tools.reproduce import StageError, plan_stages, reproduction_tables, run_stages
+    from tlcbench.reports.reproduction import render_reproduction
+
+    try:
+        plan = load_recipe(recipe)
+    except RecipeError as exc:
+        fail(str(exc))
+    out = out if out is not None else Path("runs") / "reproduce" / plan.name
+    stages = plan_stages(plan, out)
+    if dry_run:
+        for index, stage in enumerate(stages, 1):
+            state = "complete" if stage.recorded_command() is not None else "to run"
+            command = shlex.join(stage.command) if stage.command else "(built in this process)"
+            typer.echo(f"[{index}/{len(stages)}] {stage.name} ({state})\n    {command}")
+        return
+    about = f" ({plan.description})" if plan.description else ""
+    typer.echo(f"reproduce {plan.name}: {len(stages)} stages in {out}{about}")
+    try:
+        run_stages(stages, out, echo=lambda line: typer.echo(line, err=True), local_only=plan.local_only)
+    except RecipeError as exc:
+        fail(str(exc))
+    except StageError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        typer.echo("re-run the same command to continue from here", err=True)
+        raise typer.Exit(STAGE_FAILED) from None
+    tables_dir = out / "tables"
+    tables_dir.mkdir(parents=True, exist_ok=True)
+    for table in reproduction_tables(plan, stages):
+        for fmt in ("md", "csv"):
+            (tables_dir / f"{table.name}.{fmt}").write_text(render_reproduction(table, fmt))
+        title = {"table2": "Table 2: success (%) on LIBERO", "table3": "Table 3: success (%) under perturbations"}
+        typer.echo(f"\n{title[table.name]} ({out / 'tables' / table.name}.md)\n")
+        typer.echo(render_reproduction(table, "md"))
+
+
+def register(app: typer.Typer) -> None:
+    """Add `reproduce` to the `tlcbench` app."""
+    app.command(no_args_is_help=True)(reproduce)
