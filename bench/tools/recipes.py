@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import difflib
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -131,7 +131,11 @@ class Recipe:
     encoders: dict[str, str]  # clip, dinov2, smolvlm: hub ids or folders (unused with tiny_encoders)
     train: TrainSpec
     evaluation: EvalSpec
-    local_only: bool = field(default=False)  # nothing is fetched from the hub: children run with HF_HUB_OFFLINE=1
+
+    @property
+    def local_only(self) -> bool:
+        """Nothing is fetched from the hub (tiny encoders, local or recorded data): children get HF_HUB_OFFLINE=1."""
+        return self.tiny_encoders and (self.dataset.record is not None or self.dataset.root is not None)
 
 
 # -- Reading --
@@ -371,7 +375,6 @@ def load_recipe(name_or_path: str) -> Recipe:
         encoders={key: value for key, value in names.items() if value is not None},
         train=_read_train(top.table("train"), policies),
         evaluation=_read_eval(top.table("eval")),
-        local_only=tiny and (dataset.record is not None or dataset.root is not None),
     )
     top.finish()
     _check_names(recipe)

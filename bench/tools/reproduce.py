@@ -35,9 +35,12 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tlcbench.bench.tools.recipes import TRAINABLE, Recipe, RecipeError
+
+if TYPE_CHECKING:
+    from tlcbench.reports.reproduction import ReproductionTable
 
 __all__ = ["MARKER", "Stage", "StageError", "checkpoint_of", "plan_stages", "reproduction_tables", "run_stages"]
 
@@ -342,7 +345,7 @@ def run_stages(stages: list[Stage], out: Path, *, echo: Callable[[str], None], l
 # -- Tables --
 
 
-def reproduction_tables(recipe: Recipe, stages: list[Stage]) -> list[Any]:
+def reproduction_tables(recipe: Recipe, stages: list[Stage]) -> list[ReproductionTable]:
     """Table 2 and (when the recipe evaluates it) Table 3 from the eval stages' records; Table 3 reports each
     policy's Table 2 seed."""
     from tlcbench.reports.records import load_records
