@@ -22,17 +22,22 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from tlcbench.reports.layouts import GROUP_COLUMNS, POOLED, SUITE_COLUMNS, Cell, success_layout
+from tlcbench.reports.record_format import Tally
 
 __all__ = [
     "PAPER",
     "POLICY_LABELS",
     "ReproductionRow",
     "ReproductionTable",
+    "SeverityRow",
+    "SeverityTable",
     "render_reproduction",
+    "render_severity",
     "reproduction_table",
+    "severity_table",
 ]
 
-TableName = Literal["table2", "table3"]
+TableName = Literal["table2", "table3", "official"]  # official: LIBERO-plus's variants beside our grid's Table 3
 POLICY_LABELS = {
     "smolvla": "SmolVLA",
     "multi_task_dit": "Multitask DiT",
@@ -42,8 +47,9 @@ POLICY_LABELS = {
     "tlc_dit_no_film_no_cnn": "(d) w/o FiLM & CNN",
     "tlc_dit_no_film": "(e) w/o FiLM",
     "tlc_dit_no_film_no_coord": "(f) w/o FiLM & Coord.",
+    "act": "ACT",
 }
-SUMMARY = {"table2": "Avg.", "table3": "Total"}
+SUMMARY = {"table2": "Avg.", "table3": "Total", "official": "Total"}
 # The paper's published success rates in percent (Tables II and III), by column label.
 _T2 = ("Object", "Spatial", "Goal", "Long-10", "Avg.")
 _T3 = ("Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout", "Total")
@@ -74,6 +80,7 @@ PAPER: dict[str, dict[str, dict[str, float]]] = {
         }.items()
     },
 }
+PAPER["official"] = PAPER["table3"]  # the paper's Table 3 is LIBERO-plus's official variants
 
 
 @dataclass(frozen=True)
@@ -216,7 +223,7 @@ def render_reproduction(table: ReproductionTable, fmt: Literal["md", "csv"]) -> 
             for cell, column in zip(row.cells, table.columns, strict=True):
                 bounds = cell.interval() or (None, None)
                 line += [cell.rate, *bounds, row.paper.get(column)]
-            bounds = row.pooled.interval() if table.name == "table3" else None
+            bounds = row.pooled.interval() if table.name != "table2" else None
             line += [row.summary, *(bounds or (None, None)), row.paper.get(summary)]
             spread = row.over_seeds() or (None, None)
             writer.writerow([*line, len(row.seed_summaries), *spread, row.n, row.errors])
@@ -230,11 +237,92 @@ def render_reproduction(table: ReproductionTable, fmt: Literal["md", "csv"]) -> 
         cells = [row.label, f"{row.seed} ({', '.join(map(str, row.seed_summaries))})"]
         for cell, column in zip(row.cells, table.columns, strict=True):
             cells += [_ours(cell), _paper(row, column)]
-        if table.name == "table3":
+        if table.name != "table2":
             ours = _ours(row.pooled)
         else:
             ours = "—" if row.summary is None else f"{100 * row.summary:.2f}"
         errors = f" ({row.errors} errors)" if row.errors else ""
         cells += [ours, _paper(row, summary), _over_seeds(row), f"{row.n}{errors}"]
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# -- Severity --
+
+
+@dataclass(frozen=True)
+class SeverityRow:
+    """One policy and perturbation group of the reported seed: unperturbed first, then one cell per level."""
+
+    policy: str
+    label: str
+    seed: int
+    group: str  # the group's column label (Camera, Robot, ...)
+    cells: tuple[Cell, ...]  # (unperturbed, level of SeverityTable.levels...)
+
+
+@dataclass(frozen=True)
+class SeverityTable:
+    """Success against severity, per group: does it fall as the level rises?"""
+
+    levels: tuple[int, ...]  # the levels that ran
+    rows: tuple[SeverityRow, ...]
+    name: str = "severity"
+
+
+def _evaluated(cell: Cell) -> bool:
+    return bool(cell.n or cell.errors)
+
+
+def severity_table(
+    unperturbed: Mapping[str, Sequence[Mapping[str, Any]]],
+    perturbed: Mapping[str, Sequence[Mapping[str, Any]]],
+    seeds: Mapping[str, int],
+) -> SeverityTable:
+    """Per policy (name -> the reported seed's records) and group, the unperturbed success and each level's."""
+    layouts = {policy: success_layout(records, "level") for policy, records in perturbed.items()}
+    ran = sorted(
+        {
+            int(column.removeprefix("Level "))
+            for layout in layouts.values()
+            for row in layout.rows
+            for column, cell in zip(layout.data_columns, row.cells, strict=False)
+            if _evaluated(cell)
+        }
+    )
+    rows = []
+    for policy, layout in layouts.items():
+        tally = Tally()
+        for record in unperturbed.get(policy, ()):
+            tally.add(record)
+        base = Cell(tally.n, tally.successes, tally.errors)
+        for row in layout.rows:
+            by_level = dict(zip(layout.data_columns, row.cells, strict=False))
+            cells = (base, *(by_level[f"Level {level}"] for level in ran))
+            label = POLICY_LABELS.get(policy, policy)
+            rows.append(SeverityRow(policy, label, seeds[policy], row.keys[0], cells))
+    return SeverityTable(tuple(ran), tuple(rows))
+
+
+def render_severity(table: SeverityTable, fmt: Literal["md", "csv"]) -> str:
+    """Markdown (each cell: success with its Wilson interval, and n) or CSV (one number per column)."""
+    columns = ["none", *(f"Level {level}" for level in table.levels)]
+    if fmt == "csv":
+        out = io.StringIO()
+        writer = csv.writer(out, lineterminator="\n")
+        header = ["policy", "seed", "group"]
+        for column in columns:
+            header += [column, f"{column} ci_low", f"{column} ci_high", f"{column} n"]
+        writer.writerow(header)
+        for row in table.rows:
+            line: list[Any] = [row.policy, row.seed, row.group]
+            for cell in row.cells:
+                line += [cell.rate, *(cell.interval() or (None, None)), cell.n]
+            writer.writerow(line)
+        return out.getvalue()
+    header = ["Model (seed)", "Group", *(f"{c} (n)" for c in columns)]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row in table.rows:
+        cells = [f"{_ours(cell)} ({cell.n})" for cell in row.cells]
+        lines.append("| " + " | ".join([f"{row.label} ({row.seed})", row.group, *cells]) + " |")
     return "\n".join(lines) + "\n"

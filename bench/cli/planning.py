@@ -152,6 +152,11 @@ def plan_run(request: RunRequest, out: Path, *, new_folder: bool = False) -> Run
             f"policy '{r.policy}' cannot run {task.suite} task {task.task_id} ({task.name}): {exc}; "
             f"tasks of {task.suite} it supports: {', '.join(map(str, supported)) or 'none'}"
         )
+    trained = getattr(policy, "image_shape", None)  # (C, H, W) of a checkpoint's camera inputs
+    if trained is not None and tuple(trained[1:]) != (r.image_size, r.image_size):
+        size = f"the cameras render {r.image_size}x{r.image_size} (--image-size)"
+        mismatch = f"note: {r.policy} was trained on {trained[2]}x{trained[1]} images; {size}"
+        note = f"{note}\n{mismatch}" if note else mismatch
     return RunPlan(spec, suite, policy, spec.expand(suite, policy.identity), out, note)
 
 

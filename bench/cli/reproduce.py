@@ -5,7 +5,8 @@
 
 The recipe is checked whole before the first stage (`bench.tools.recipes`); the stages (`bench.tools.reproduce`)
 are real processes (`tlcbench record`, `lerobot-train`, `tlcbench run`); a second run skips what is complete and
-takes up what is not. The tables end up printed and in `OUT/tables/` (markdown and CSV).
+takes up what is not. The tables end up printed and in `OUT/tables/` (markdown and CSV); on our perturbation grid
+also success against severity (`severity.md|csv|png|svg`).
 """
 
 from __future__ import annotations
@@ -31,8 +32,15 @@ def reproduce(
     import shlex
 
     from tlcbench.bench.tools.recipes import RecipeError, load_recipe
-    from tlcbench.bench.tools.reproduce import StageError, plan_stages, reproduction_tables, run_stages
-    from tlcbench.reports.reproduction import render_reproduction
+    from tlcbench.bench.tools.reproduce import (
+        StageError,
+        plan_stages,
+        reproduction_tables,
+        run_stages,
+        severity_outputs,
+    )
+    from tlcbench.reports.plots import save_figure
+    from tlcbench.reports.reproduction import render_reproduction, render_severity
 
     try:
         plan = load_recipe(recipe)
@@ -58,12 +66,25 @@ def reproduce(
         raise typer.Exit(STAGE_FAILED) from None
     tables_dir = out / "tables"
     tables_dir.mkdir(parents=True, exist_ok=True)
-    for table in reproduction_tables(plan, stages):
+    tables = reproduction_tables(plan, stages)
+    for table in tables:
         for fmt in ("md", "csv"):
             (tables_dir / f"{table.name}.{fmt}").write_text(render_reproduction(table, fmt))
-        title = {"table2": "Table 2: success (%) on LIBERO", "table3": "Table 3: success (%) under perturbations"}
-        typer.echo(f"\n{title[table.name]} ({out / 'tables' / table.name}.md)\n")
+        title = {
+            "table2": "Table 2: success (%) on LIBERO",
+            "table3": "Table 3: success (%) under perturbations",
+            "official": "LIBERO-plus's official variants: success (%) per category",
+        }
+        typer.echo(f"\n{title[table.name]} ({tables_dir / table.name}.md)\n")
         typer.echo(render_reproduction(table, "md"))
+    severity = severity_outputs(plan, stages, tables)
+    if severity is not None:
+        table, figure = severity
+        for fmt in ("md", "csv"):
+            (tables_dir / f"severity.{fmt}").write_text(render_severity(table, fmt))
+        figures = save_figure(figure, tables_dir / "severity")
+        typer.echo(f"\nSuccess (%) against severity ({tables_dir / 'severity'}.md, figure {figures[0]})\n")
+        typer.echo(render_severity(table, "md"))
 
 
 def register(app: typer.Typer) -> None:

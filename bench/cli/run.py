@@ -181,6 +181,9 @@ def run(
     ] = None,
     seed: SeedOption = 0,
     max_steps: MaxStepsOption = None,
+    image_size: Annotated[
+        int, typer.Option(help="Rendered camera image side in pixels: the size the policy was trained on.")
+    ] = 224,
     workers: Annotated[
         int,
         typer.Option(
@@ -316,7 +319,7 @@ def run(
     official = OfficialOptions(category, sample, robot_init, prompt, liberoplus_assets)
     request = RunRequest(
         policy, checkpoint, suite, tasks, episodes, seed, max_steps, workers,
-        perturb=perturb, levels=levels, variants=variants, grid=grid, official=official,
+        image_size=image_size, perturb=perturb, levels=levels, variants=variants, grid=grid, official=official,
     )  # fmt: skip
     plan = plan_run(request, out)
     if envs_per_worker > 1 and not getattr(plan.policy, "batches", False):

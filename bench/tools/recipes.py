@@ -26,17 +26,19 @@ __all__ = [
     "TRAINABLE",
     "DatasetSpec",
     "EvalSpec",
+    "OfficialSpec",
     "Recipe",
     "RecipeError",
     "RecordSpec",
     "Table3Spec",
     "TrainSpec",
     "load_recipe",
+    "official_variants_of",
     "recipe_path",
 ]
 
 RECIPE_DIR = Path(__file__).with_name("recipes")
-RECIPES = ("paper", "smoke")  # shipped with the project
+RECIPES = ("paper", "smoke", "quick")  # shipped with the project
 # Registry names that `lerobot-train` can train, with the LeRobot type each one trains as.
 TRAINABLE = {
     "multi_task_dit": "multi_task_dit",
@@ -47,7 +49,9 @@ TRAINABLE = {
     "tlc_dit_no_film": "tlc_dit",
     "tlc_dit_no_film_no_coord": "tlc_dit",
     "smolvla": "smolvla",
+    "act": "act",
 }
+MULTI_TASK_DIT_FAMILY = ("multi_task_dit", "tlc_dit")  # the LeRobot types that take Table I's settings and encoders
 TRAIN_RESUME = ("checkpoint", "restart")
 
 
@@ -87,7 +91,7 @@ class TrainSpec:
     num_workers: int
     device: str
     resume: str  # after a kill: "checkpoint" (LeRobot's --resume from the last checkpoint) or "restart"
-    policy: dict[str, Any]  # --policy.<field> for every Multitask DiT-family policy (Table I of the paper)
+    policy: dict[str, Any]  # --policy.<field> for every policy but SmolVLA (the paper: Table I, Multitask DiT's)
     # More --policy.<field> values per LeRobot type (tlc_dit: the model and its ablations), then per policy name.
     overrides: dict[str, dict[str, Any]]
     flags: dict[str, Any]  # any other lerobot-train flag, e.g. {"optimizer.lr" = 1e-4}
@@ -105,16 +109,26 @@ class Table3Spec:
 
 
 @dataclass(frozen=True)
+class OfficialSpec:
+    """LIBERO-plus's official variants of some base tasks, beside a Table 3 on our grid (one episode each)."""
+
+    suite: str  # one part: libero_plus_object, _spatial, _goal or _10
+    base_tasks: str  # task ids of the LIBERO suite it perturbs, e.g. "0,3"
+
+
+@dataclass(frozen=True)
 class EvalSpec:
     """`tlcbench run` settings of the evaluation stages."""
 
     episodes: int  # per task (Table 2) and per perturbation and level (grid)
     max_steps: int | None  # None: each suite's own step limit
+    image_size: int | None  # rendered camera side; None: `tlcbench run`'s default (224)
     workers: int
     seed: int
     table2_suites: tuple[str, ...]
     table2_tasks: str | None  # None: all tasks
     table3: Table3Spec | None
+    official: OfficialSpec | None = None
 
 
 @dataclass(frozen=True)
@@ -237,6 +251,8 @@ def _config_fields(lerobot_type: str) -> set[str]:
 
     if lerobot_type == "smolvla":
         from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig as config
+    elif lerobot_type == "act":
+        from lerobot.policies.act.configuration_act import ACTConfig as config
     elif lerobot_type == "tlc_dit":
         from tlcbench.policies.tlc_dit import TLCDiTConfig as config
     else:
@@ -299,17 +315,26 @@ def _read_table3(table: _Table) -> Table3Spec:
     return spec
 
 
+def _read_official(table: _Table) -> OfficialSpec:
+    spec = OfficialSpec(suite=table.get("suite", str), base_tasks=str(table.get("base_tasks", (str, int))))
+    table.finish()
+    return spec
+
+
 def _read_eval(table: _Table) -> EvalSpec:
     table3 = _read_table3(table.table("table3")) if "table3" in table.data else None
-    table.seen.add("table3")
+    official = _read_official(table.table("official")) if "official" in table.data else None
+    table.seen.update(("table3", "official"))
     spec = EvalSpec(
         episodes=table.get("episodes", int, minimum=1),
         max_steps=table.get("max_steps", int, None, minimum=1),
+        image_size=table.get("image_size", int, None, minimum=16),
         workers=table.get("workers", int, 1, minimum=1),
         seed=table.get("seed", int, 0, minimum=0),
         table2_suites=tuple(table.get("table2_suites", list)),
         table2_tasks=_tasks(table, "table2_tasks"),
         table3=table3,
+        official=official,
     )
     table.finish()
     return spec
@@ -331,6 +356,9 @@ def _check_names(recipe: Recipe) -> None:
     for suite in suites:
         if suite not in SUITES.names():
             raise RecipeError(f"{where}: unknown suite '{suite}'{_close(suite, SUITES.names())}")
+    official = recipe.evaluation.official
+    if official is not None:
+        _check_official(where, official)
     if table3 is not None and table3.perturb is not None:
         from tlcbench.bench.perturbing import parse_levels, resolve_selection
 
@@ -339,6 +367,36 @@ def _check_names(recipe: Recipe) -> None:
             parse_levels(table3.levels)
         except (LookupError, ValueError) as exc:  # UnknownNameError lists the valid names
             raise RecipeError(f"{where}: eval.table3: {exc}") from None
+
+
+def official_variants_of(spec: OfficialSpec) -> tuple[int, ...]:
+    """Indices, in the official list, of the variants of `spec.base_tasks` (RecipeError on a bad suite or id)."""
+    from tlcbench.bench.registry import SUITES
+    from tlcbench.bench.suites.libero_tasks import suite_tasks
+
+    parts = ", ".join(n for n in SUITES.names() if n.startswith("libero_plus_"))
+    if not spec.suite.startswith("libero_plus_") or spec.suite not in SUITES.names():
+        raise RecipeError(f"eval.official.suite: '{spec.suite}' is not one official-variant suite; valid: {parts}")
+    suite = SUITES.get(spec.suite)
+    (part,) = suite.parts
+    tasks = suite_tasks(suite.base_part(part))
+    try:
+        ids = [int(part) for part in spec.base_tasks.split(",")]
+    except ValueError:
+        raise RecipeError(f"eval.official.base_tasks: task ids such as 0,3, got '{spec.base_tasks}'") from None
+    if bad := [i for i in ids if not 0 <= i < len(tasks)]:
+        raise RecipeError(
+            f"eval.official.base_tasks: no task {bad[0]} in {suite.base_part(part)} (0..{len(tasks) - 1})"
+        )
+    names = {tasks[i].name for i in ids}
+    return tuple(v.index for v in suite.variants(part) if v.base_task in names)
+
+
+def _check_official(where: str, spec: OfficialSpec) -> None:
+    try:
+        official_variants_of(spec)
+    except RecipeError as exc:
+        raise RecipeError(f"{where}: {exc}") from None
 
 
 def load_recipe(name_or_path: str) -> Recipe:

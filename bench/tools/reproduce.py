@@ -5,7 +5,8 @@ The stages of a recipe (``bench.tools.recipes``), each writing one folder under 
 - ``encoders`` (tiny recipes only): tiny random CLIP, DINOv2 and SmolVLM, seeded, so two runs build the same ones;
 - ``dataset`` (recipes that record their data): ``tlcbench record`` with the scripted expert;
 - ``train <policy> seed <k>``: LeRobot's ``lerobot-train`` with the recipe's settings (``train/<policy>/seed<k>``);
-- ``eval <table> <policy> seed <k> <suite>``: ``tlcbench run`` on the last checkpoint (``eval/<table>/...``);
+- ``eval <table> <policy> seed <k> <suite>``: ``tlcbench run`` on the last checkpoint (``eval/<table>/...``; tables
+  table2, table3 and, beside a Table 3 on our grid, ``official``: LIBERO-plus's variants of some base tasks);
 - then the tables (``reports.reproduction``), printed and written to ``tables/``.
 
 A stage is complete when its process exited 0: a ``.stage.json`` marker then holds the command it ran. A second run
@@ -37,12 +38,23 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from tlcbench.bench.tools.recipes import TRAINABLE, Recipe, RecipeError
+from tlcbench.bench.tools.recipes import MULTI_TASK_DIT_FAMILY, TRAINABLE, Recipe, RecipeError, official_variants_of
 
 if TYPE_CHECKING:
-    from tlcbench.reports.reproduction import ReproductionTable
+    from matplotlib.figure import Figure
 
-__all__ = ["MARKER", "Stage", "StageError", "checkpoint_of", "plan_stages", "reproduction_tables", "run_stages"]
+    from tlcbench.reports.reproduction import ReproductionTable, SeverityTable
+
+__all__ = [
+    "MARKER",
+    "Stage",
+    "StageError",
+    "checkpoint_of",
+    "plan_stages",
+    "reproduction_tables",
+    "run_stages",
+    "severity_outputs",
+]
 
 MARKER = ".stage.json"
 TINY_ENCODER_SEED = 0  # the smoke recipe's encoders are random, but the same random every time
@@ -66,7 +78,7 @@ class Stage:
     total: int | None = None  # training steps, for the progress line
     policy: str | None = None
     seed: int | None = None
-    table: str | None = None  # eval: "table2" or "table3"
+    table: str | None = None  # eval: "table2", "table3" or "official"
     resume: str = "restart"  # train: what an incomplete folder gets (recipes.TRAIN_RESUME)
 
     @property
@@ -113,6 +125,7 @@ def _train_command(recipe: Recipe, policy: str, seed: int, folder: Path, encoder
     settings: dict[str, Any] = {}
     if lerobot_type != "smolvla":  # Table I's settings are Multitask DiT's fields; SmolVLA has its own
         settings |= recipe.train.policy
+    if lerobot_type in MULTI_TASK_DIT_FAMILY:  # ACT has its own ResNet and no text encoder
         settings |= {"vision_encoder_name": encoders["clip"], "text_encoder_name": encoders["clip"]}
     if lerobot_type == "tlc_dit":
         settings |= {"local_encoder_name": encoders["dinov2"], **ABLATIONS[policy]}
@@ -159,6 +172,7 @@ def _eval_command(
         "episodes": extra.pop("episodes", evaluation.episodes),
         "seed": evaluation.seed,
         "max-steps": evaluation.max_steps,
+        "image-size": evaluation.image_size,
         "workers": evaluation.workers,
         **extra,
         "out": out,
@@ -215,6 +229,16 @@ def plan_stages(recipe: Recipe, out: Path) -> list[Stage]:
                 command = _eval_command(recipe, policy, checkpoint, suite, folder, **extra)
                 stages.append(Stage(f"eval table3 {policy} seed {seed} {suite}", "eval", folder, command,
                                     policy=policy, seed=seed, table="table3"))  # fmt: skip
+    official = recipe.evaluation.official
+    if official is not None:  # after every grid run: the grid's tables are complete first
+        variants = ",".join(map(str, official_variants_of(official)))
+        for policy in recipe.policies:
+            for seed in recipe.seeds:
+                checkpoint = checkpoint_of(out / "train" / policy / f"seed{seed}")
+                folder = out / "eval" / "official" / policy / f"seed{seed}" / official.suite
+                command = _eval_command(recipe, policy, checkpoint, official.suite, folder, tasks=variants, episodes=1)
+                stages.append(Stage(f"eval official {policy} seed {seed} {official.suite}", "eval", folder, command,
+                                    policy=policy, seed=seed, table="official"))  # fmt: skip
     return stages
 
 
@@ -345,22 +369,54 @@ def run_stages(stages: list[Stage], out: Path, *, echo: Callable[[str], None], l
 # -- Tables --
 
 
-def reproduction_tables(recipe: Recipe, stages: list[Stage]) -> list[ReproductionTable]:
-    """Table 2 and (when the recipe evaluates it) Table 3 from the eval stages' records; Table 3 reports each
-    policy's Table 2 seed."""
-    from tlcbench.reports.records import load_records
-    from tlcbench.reports.reproduction import reproduction_table
+Runs = dict[str, dict[str, dict[int, list[dict[str, Any]]]]]  # table -> policy -> seed -> episode records
 
-    runs: dict[str, dict[str, dict[int, list[dict[str, Any]]]]] = {}
+
+def _eval_records(stages: list[Stage]) -> Runs:
+    from tlcbench.reports.records import load_records
+
+    runs: Runs = {}
     for stage in stages:
         if stage.kind == "eval" and stage.table and stage.policy is not None and stage.seed is not None:
             records, _ = load_records([stage.folder])
             seeds = runs.setdefault(stage.table, {}).setdefault(stage.policy, {})
             seeds.setdefault(stage.seed, []).extend(records)
+    return runs
+
+
+def reproduction_tables(recipe: Recipe, stages: list[Stage]) -> list[ReproductionTable]:
+    """Table 2 and (when the recipe evaluates them) Table 3 and the official variants' table from the eval stages'
+    records; the later tables report each policy's Table 2 seed."""
+    from tlcbench.reports.reproduction import reproduction_table
+
+    runs = _eval_records(stages)
     tables = []
     if "table2" in runs:
         tables.append(reproduction_table(runs["table2"], "table2"))
-    if "table3" in runs:
-        chosen = {row.policy: row.seed for row in tables[0].rows} if tables else None
-        tables.append(reproduction_table(runs["table3"], "table3", chosen))
+    chosen = {row.policy: row.seed for row in tables[0].rows} if tables else None
+    for name in ("table3", "official"):
+        if name in runs:
+            tables.append(reproduction_table(runs[name], name, chosen))
     return tables
+
+
+def severity_outputs(
+    recipe: Recipe, stages: list[Stage], tables: list[ReproductionTable]
+) -> tuple[SeverityTable, Figure] | None:
+    """On our grid (Table 3 by `perturb` and `levels`): success against severity per group, of each policy's
+    reported seed, with Table 2's unperturbed episodes as level 0, as a table and a figure."""
+    from tlcbench.reports.layouts import success_layout
+    from tlcbench.reports.plots import severity_figure, unperturbed_baseline
+    from tlcbench.reports.reproduction import severity_table
+
+    table3 = recipe.evaluation.table3
+    runs = _eval_records(stages)
+    if table3 is None or table3.perturb is None or "table3" not in runs or not tables:
+        return None
+    seeds = {row.policy: row.seed for row in tables[0].rows}
+    unperturbed = {policy: runs.get("table2", {}).get(policy, {}).get(seed, []) for policy, seed in seeds.items()}
+    perturbed = {policy: runs["table3"][policy][seed] for policy, seed in seeds.items() if policy in runs["table3"]}
+    table = severity_table(unperturbed, perturbed, seeds)
+    every = [record for records in perturbed.values() for record in records]
+    baseline = unperturbed_baseline([record for records in unperturbed.values() for record in records] + every)
+    return table, severity_figure(success_layout(every, "level"), baseline)

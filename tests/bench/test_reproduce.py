@@ -73,6 +73,40 @@ def test_the_paper_recipe_plans_the_papers_experiment_and_a_dry_run_writes_nothi
     assert not out.exists()
 
 
+def test_the_quick_recipe_trains_act_from_scratch_and_renders_as_it_recorded(tmp_path: Path) -> None:
+    stages = plan_stages(load_recipe("quick"), tmp_path / "quick")
+    assert [s.kind for s in stages] == ["dataset", "train", "eval", "eval", "eval"]  # no encoders to build for ACT
+    record, train, table2, table3, official = (list(s.command) for s in stages)
+    assert record[record.index("--image-size") + 1] == "96" and record[record.index("--episodes") + 1] == "50"
+    for flag in ("--policy.type=act", "--policy.pretrained_backbone_weights=null", "--policy.use_vae=false",
+                 "--policy.chunk_size=20", "--policy.n_action_steps=8", "--steps=7000"):  # fmt: skip
+        assert flag in train, flag
+    assert not any("encoder_name" in flag for flag in train)  # ACT has its own ResNet, no CLIP
+    for command in (table2, table3):
+        assert command[command.index("--image-size") + 1] == "96"  # the policy sees what it was trained on
+    assert table3[table3.index("--levels") + 1] == "1,3,5" and table3[table3.index("--episodes") + 1] == "20"
+    # Beside the grid: LIBERO-plus's own variants of task 0, by their index in the official list.
+    assert stages[4].table == "official" and official[official.index("--suite") + 1] == "libero_plus_object"
+    from tlcbench.bench.registry import SUITES
+
+    variants = SUITES.get("libero_plus_object").variants("libero_plus_object")
+    indices = [int(i) for i in official[official.index("--tasks") + 1].split(",")]
+    task0 = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
+    assert indices == [v.index for v in variants if v.base_task == task0] and len(indices) == 242
+    assert official[official.index("--episodes") + 1] == "1"
+    quick = (RECIPE_DIR / "quick.toml").read_text().replace("dim_model = 256", "hidden_dim = 256")
+    (tmp_path / "mine.toml").write_text(quick)
+    with pytest.raises(RecipeError, match=r"train\.policy\.hidden_dim: not a field of LeRobot's act config"):
+        load_recipe(str(tmp_path / "mine.toml"))
+    errors = (('suite = "libero_plus_object"', 'suite = "libero_plus"',
+               "not one official-variant suite; valid: libero_plus_10, libero_plus_goal, libero_plus_object"),
+              ('base_tasks = "0"', 'base_tasks = "10"', "no task 10 in libero_object \\(0..9\\)"))  # fmt: skip
+    for old, new, message in errors:
+        (tmp_path / "mine.toml").write_text((RECIPE_DIR / "quick.toml").read_text().replace(old, new))
+        with pytest.raises(RecipeError, match=f"mine.toml: eval.official.{old.split()[0]}: .*{message}"):
+            load_recipe(str(tmp_path / "mine.toml"))
+
+
 @pytest.mark.parametrize(
     ("replace", "message"),
     [
@@ -107,15 +141,15 @@ def test_a_dataset_folder_that_does_not_exist_and_an_unknown_recipe(tmp_path: Pa
     code, _, stderr = reproduce(recipe, "--out", tmp_path / "out")
     assert code == 2 and "dataset.root: " in stderr and "no-such-dataset is not a LeRobotDataset folder" in stderr
     code, _, stderr = reproduce("smokey", "--out", tmp_path / "out")
-    assert code == 2 and "no recipe 'smokey': give a TOML file or one of paper, smoke" in stderr
+    assert code == 2 and "no recipe 'smokey': give a TOML file or one of paper, smoke, quick" in stderr
     assert not (tmp_path / "out").exists()
 
 
 # -- Running: the real stages --
 
 
-def tables_of(out: Path) -> dict[str, str]:
-    return {path.name: path.read_text() for path in sorted((out / "tables").iterdir())}
+def tables_of(out: Path) -> dict[str, bytes]:
+    return {path.name: path.read_bytes() for path in sorted((out / "tables").iterdir())}
 
 
 def children_of(pid: int) -> list[int]:
@@ -166,8 +200,15 @@ def test_smoke_runs_end_to_end_and_a_second_run_only_prints_the_tables(tmp_path:
             trained = checkpoint_of(out.resolve() / "train" / str(stage.policy) / f"seed{stage.seed}")
             assert {r["policy"]["checkpoint"] for r in records} == {str(trained)}
             assert len(records) == (2 if stage.table == "table2" else 7)
-    tables = tables_of(out)
-    assert set(tables) == {"table2.md", "table2.csv", "table3.md", "table3.csv"}
+    files = tables_of(out)
+    assert set(files) == {f"{name}.{fmt}" for name in ("table2", "table3", "severity") for fmt in ("md", "csv")} | {
+        "severity.png",
+        "severity.svg",
+    }
+    tables = {name: files[name].decode() for name in files if name.endswith(".md")}
+    # Success against severity, per group: the unperturbed episodes (Table 2's) and the one level that ran.
+    assert tables["severity.md"].startswith("| Model (seed) | Group | none (n) | Level 3 (n) |\n")
+    assert tables["severity.md"].count("| Multitask DiT (") == 7 and tables["severity.md"] in done.stdout
     for label in ("| Multitask DiT | ", "| TLC-DiT | ", "(1, 2, 3)"):
         assert label in tables["table2.md"] and label in tables["table3.md"]
     header = tables["table3.md"].splitlines()[0]
@@ -180,7 +221,7 @@ def test_smoke_runs_end_to_end_and_a_second_run_only_prints_the_tables(tmp_path:
                            env={**os.environ, "MUJOCO_GL": "egl"}, timeout=600)  # fmt: skip
     assert again.returncode == 0
     assert again.stderr.count(": complete") == len(stages) and "running" not in again.stderr
-    assert tables_of(out) == tables
+    assert tables_of(out) == files  # the figures too, byte for byte
 
 
 def episode_outcomes(run: Path) -> list[tuple[str, str, bool, int]]:

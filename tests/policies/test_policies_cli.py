@@ -43,3 +43,22 @@ def test_record_and_info_refuse_bad_input_in_one_line(tmp_path: Path) -> None:
                "--episodes")  # fmt: skip
     fails_with(["policies", "info", "zero"], "no parameters")
     fails_with(["policies", "info", "tlc_ditt"], "did you mean 'tlc_dit'")
+
+
+def test_run_renders_at_image_size_and_says_when_the_checkpoint_was_trained_on_another(
+    act_checkpoint: Path, tmp_path: Path
+) -> None:
+    import json
+
+    features = json.loads((act_checkpoint / "config.json").read_text())["input_features"]
+    trained = features["observation.images.image"]["shape"][1]
+    out = tmp_path / "out"
+    args = [*RUN, "--policy", "act", "--checkpoint", str(act_checkpoint), "--image-size", "48", "--out", str(out)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert f"note: act was trained on {trained}x{trained} images; the cameras render 48x48 (--image-size)" in (
+        result.stderr
+    )
+    assert json.loads((out / "manifest.json").read_text())["spec"]["image_size"] == 48
+    result = CliRunner().invoke(app, [*args[:-4], "--image-size", str(trained), "--out", str(tmp_path / "same")])
+    assert result.exit_code == 0 and "was trained on" not in result.stderr

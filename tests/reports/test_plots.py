@@ -8,6 +8,7 @@ import pytest
 from matplotlib.collections import PolyCollection
 from matplotlib.container import BarContainer
 from test_layouts import BASELINE, OURS, SUITE_RECORDS, group_records
+from test_reproduction import episode
 
 from tlcbench.reports.layouts import success_layout
 from tlcbench.reports.plots import (
@@ -66,3 +67,26 @@ def test_figures_refuse_the_wrong_layout() -> None:
         severity_figure(success_layout(SUITE_RECORDS, by="suite"))
     with pytest.raises(ValueError, match="by='group' or by='suite'"):
         success_bars_figure(success_layout(SUITE_RECORDS, by="task"))
+
+
+def test_severity_lines_join_the_levels_that_ran() -> None:
+    # A run of levels 1, 3, 5: no gaps at levels 2 and 4, and no ticks for them.
+    records = [episode("act", 1, i, i < 4, "libero_object") for i in range(5)] + [
+        episode("act", 1, 10 * level + i, i < hits, "libero_object", "camera", level)
+        for level, hits in ((1, 4), (3, 2), (5, 1))
+        for i in range(5)
+    ]
+    figure = severity_figure(success_layout(records, by="level"), baseline=unperturbed_baseline(records))
+    (line,) = figure.axes[0].get_lines()
+    assert list(line.get_xdata()) == [0, 1, 3, 5]
+    assert list(line.get_ydata()) == [80, 80, 40, 20]
+    assert [t.get_text() for t in figure.axes[0].get_xticklabels()] == ["none", "1", "3", "5"]
+
+
+def test_the_same_figure_is_written_to_the_same_bytes(tmp_path: Path) -> None:
+    records = group_records()
+    for folder in ("a", "b"):
+        figure = severity_figure(success_layout(records, by="level"), baseline=unperturbed_baseline(records))
+        save_figure(figure, tmp_path / folder / "severity")
+    for fmt in ("png", "svg"):
+        assert (tmp_path / "a" / f"severity.{fmt}").read_bytes() == (tmp_path / "b" / f"severity.{fmt}").read_bytes()

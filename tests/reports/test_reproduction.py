@@ -6,16 +6,18 @@ from typing import Any
 
 import pytest
 
-from tlcbench.reports.reproduction import render_reproduction, reproduction_table
+from tlcbench.reports.reproduction import render_reproduction, render_severity, reproduction_table, severity_table
 
 
-def episode(policy: str, seed: int, i: int, success: bool, suite: str, group: str = "none") -> dict[str, Any]:
+def episode(
+    policy: str, seed: int, i: int, success: bool, suite: str, group: str = "none", level: int = 3
+) -> dict[str, Any]:
     return {
         "key": f"{policy}-{seed}-{suite}-{group}-{i}",
         "suite": suite,
         "task_id": 0,
         "task_name": "task_0",
-        "perturbation": {"group": group, "name": f"{group}_x", "level": 3 if group != "none" else 0, "params": {}},
+        "perturbation": {"group": group, "name": f"{group}_x", "level": level if group != "none" else 0, "params": {}},
         "policy": {"name": policy, "checkpoint": f"/ckpt/{policy}/seed{seed}", "config_digest": f"d{seed}"},
         "variant": f"v{i}",
         "success": success,
@@ -86,3 +88,37 @@ def test_a_policy_the_paper_lacks_gets_no_paper_numbers() -> None:
     assert row.label == "my_policy" and row.paper == {}
     line = render_reproduction(reproduction_table(runs, "table2"), "md").splitlines()[2]
     assert "| 30.00 | — | 30.00 (one seed) | 20 |" in line
+
+
+def test_the_severity_table_puts_the_unperturbed_episodes_before_the_levels_that_ran() -> None:
+    # Unperturbed 8/10; camera at levels 1, 3, 5: 4/5, 2/5, 0/5; noise only at level 3: 5/5 (level 5's cell empty).
+    unperturbed = [episode("act", 1, i, i < 8, "libero_object") for i in range(10)]
+    perturbed = [
+        episode("act", 1, 10 * level + i, i < hits, "libero_object", "camera", level)
+        for level, hits in ((1, 4), (3, 2), (5, 0))
+        for i in range(5)
+    ] + [episode("act", 1, 100 + i, True, "libero_object", "noise", 3) for i in range(5)]
+    table = severity_table({"act": unperturbed}, {"act": perturbed}, {"act": 1})
+    assert table.levels == (1, 3, 5)  # levels 2 and 4 never ran: no column for them
+    camera, noise = table.rows
+    assert (camera.label, camera.group, noise.group) == ("ACT", "Camera", "Noise")
+    assert [cell.rate for cell in camera.cells] == [0.8, 0.8, 0.4, 0.0]
+    assert [cell.n for cell in noise.cells] == [10, 0, 5, 0]
+    lines = render_severity(table, "md").splitlines()
+    assert lines[0] == "| Model (seed) | Group | none (n) | Level 1 (n) | Level 3 (n) | Level 5 (n) |"
+    assert lines[2].startswith("| ACT (1) | Camera | 80.00 [49.0, 94.3] (10) | 80.00 [37.6, 96.4] (5) |")
+    assert lines[3].endswith("| — (0) | 100.00 [56.6, 100.0] (5) | — (0) |")
+    csv_lines = render_severity(table, "csv").splitlines()
+    assert csv_lines[0].startswith("policy,seed,group,none,none ci_low,none ci_high,none n,Level 1,")
+    assert csv_lines[1].startswith("act,1,Camera,0.8,")
+    low, high, n = csv_lines[1].split(",")[-3:]  # level 5: 0/5, Wilson upper bound z^2 / (n + z^2) = 0.434
+    assert (float(low), round(float(high), 3), n) == (0.0, 0.434, "5")
+
+
+def test_the_official_variants_table_is_laid_out_as_table3_with_the_papers_table3_beside() -> None:
+    records = [episode("tlc_dit", 1, i, i < 3, "libero_plus_object", "camera") for i in range(4)]
+    table = reproduction_table({"tlc_dit": {1: records}}, "official")
+    (row,) = table.rows
+    assert table.columns == ("Camera",) and table.summary_label == "Total"
+    assert row.pooled.n == 4 and row.summary == pytest.approx(0.75) and row.paper["Camera"] == 48.78
+    assert "| 75.00 [30.1, 95.4] | 48.78 |" in render_reproduction(table, "md")
