@@ -54,12 +54,15 @@ __all__ = [
     "reproduction_tables",
     "run_stages",
     "severity_outputs",
+    "training_step",
 ]
 
 MARKER = ".stage.json"
 TINY_ENCODER_SEED = 0  # the smoke recipe's encoders are random, but the same random every time
 PROGRESS_EVERY_S = 10.0
-_STEP = re.compile(rb"step:(\d+)")
+# lerobot-train's progress bar ("| 1706/7000 [") is exact; its log lines round ("step:2K") and come in buffered.
+_BAR_STEP = re.compile(rb"\| *(\d+)/\d+ \[")
+_LOG_STEP = re.compile(rb"step:(\d+)(K?) ")
 _PR_SET_PDEATHSIG = 1
 
 
@@ -266,13 +269,23 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
+def training_step(log_tail: bytes) -> int | None:
+    """The last training step the end of a `lerobot-train` log shows."""
+    if bars := _BAR_STEP.findall(log_tail):
+        return int(bars[-1])
+    if lines := _LOG_STEP.findall(log_tail):
+        number, thousands = lines[-1]
+        return int(number) * (1000 if thousands else 1)
+    return None
+
+
 def _progress(stage: Stage) -> str | None:
     """A short progress note for a running stage, from what it has written so far."""
     if stage.kind == "train" and stage.log.exists():
         with stage.log.open("rb") as handle:
             handle.seek(max(0, stage.log.stat().st_size - 8192))
-            steps = _STEP.findall(handle.read())
-        return f"step {int(steps[-1])}/{stage.total}" if steps else None
+            step = training_step(handle.read())
+        return f"step {step}/{stage.total}" if step is not None else None
     records = stage.folder / "episodes.jsonl"
     if stage.kind == "eval" and records.exists():
         with records.open("rb") as handle:

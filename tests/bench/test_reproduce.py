@@ -18,7 +18,15 @@ from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
 from tlcbench.bench.tools.recipes import RECIPE_DIR, RECIPES, RecipeError, load_recipe
-from tlcbench.bench.tools.reproduce import MARKER, Stage, StageError, checkpoint_of, plan_stages, run_stages
+from tlcbench.bench.tools.reproduce import (
+    MARKER,
+    Stage,
+    StageError,
+    checkpoint_of,
+    plan_stages,
+    run_stages,
+    training_step,
+)
 
 TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
 SMOKE = (RECIPE_DIR / "smoke.toml").read_text()
@@ -324,3 +332,10 @@ def test_two_reproductions_cannot_share_a_folder(tmp_path: Path) -> None:
         fcntl.flock(held, fcntl.LOCK_EX)
         code, _, stderr = reproduce("smoke", "--out", out)
     assert code == 2 and f"another tlcbench reproduce is running on {out}" in stderr
+
+
+def test_the_training_progress_is_read_from_the_bar_and_else_from_the_log_lines() -> None:
+    bar = b"Training:  24%|##4       | 1705/7000 [15:21<45:25,  1.94step/s]Training:  24%|##4  | 1706/7000 [15:21<47:34"
+    assert training_step(b"INFO ot_train.py:641 step:2K smpl:14K ep:1 " + bar) == 1706
+    assert training_step(b"INFO ot_train.py:641 step:900 smpl:7K ep:51\nINFO ot_train.py:641 step:2K smpl:14K ") == 2000
+    assert training_step(b"INFO ot_train.py:641 step:20 smpl:80 ") == 20 and training_step(b"loading") is None
