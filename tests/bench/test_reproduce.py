@@ -92,7 +92,7 @@ def test_the_quick_recipe_trains_act_from_scratch_and_renders_as_it_recorded(tmp
     assert not any("encoder_name" in flag for flag in train)  # ACT has its own ResNet, no CLIP
     for command in (table2, table3):
         assert command[command.index("--image-size") + 1] == "96"  # the policy sees what it was trained on
-    assert table3[table3.index("--levels") + 1] == "1,3,5" and table3[table3.index("--episodes") + 1] == "20"
+    assert table3[table3.index("--levels") + 1] == "1,3,5" and table3[table3.index("--episodes") + 1] == "10"
     # Beside the grid: LIBERO-plus's own variants of task 0, by their index in the official list.
     assert stages[4].table == "official" and official[official.index("--suite") + 1] == "libero_plus_object"
     from tlcbench.bench.registry import SUITES
