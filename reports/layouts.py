@@ -85,6 +85,11 @@ class Cell:
         """successes / n in [0, 1]; None without episodes."""
         return self.successes / self.n if self.n else None
 
+    @property
+    def ran(self) -> bool:
+        """Whether any episode fell in the cell (an outcome or an error), e.g. a level the run asked for."""
+        return bool(self.n or self.errors)
+
     def interval(self, confidence: float = 0.95) -> tuple[float, float] | None:
         """The Wilson interval of the rate; None without episodes."""
         return wilson_interval(self.successes, self.n, confidence) if self.n else None

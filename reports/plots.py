@@ -23,7 +23,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from tlcbench.reports.layouts import UNPERTURBED, Cell, Layout, Row, policy_identity, policy_labels
+from tlcbench.reports.layouts import UNPERTURBED, Cell, Layout, policy_identity, policy_labels
 from tlcbench.reports.record_format import Tally
 
 __all__ = ["figure_png", "save_figure", "severity_figure", "success_bars_figure", "unperturbed_baseline"]
@@ -55,11 +55,6 @@ def _percent_band(cells: list[Cell]) -> tuple[list[float], list[float], list[flo
     return rates, lows, highs
 
 
-def _ran(row: Row, column: int) -> bool:
-    cell = row.cells[column]
-    return bool(cell.n or cell.errors)
-
-
 def severity_figure(layout: Layout, baseline: Mapping[str, Cell] | None = None) -> Figure:
     """Success against severity level, a panel per perturbation group, a line per policy with its Wilson band.
 
@@ -78,7 +73,7 @@ def severity_figure(layout: Layout, baseline: Mapping[str, Cell] | None = None) 
     for ax, group in zip(axes.flat, groups, strict=False):
         for row in (r for r in layout.rows if r.keys[0] == group):
             # Levels this row never ran (a run of levels 1,3,5) are left out, so the line joins the ones it ran.
-            ran = [(level, cell) for level, cell in zip(levels, row.cells, strict=False) if cell.n or cell.errors]
+            ran = [(level, cell) for level, cell in zip(levels, row.cells, strict=False) if cell.ran]
             x, cells = [level for level, _ in ran], [cell for _, cell in ran]
             if baseline and row.policy in baseline:
                 cells, x = [baseline[row.policy], *cells], [0, *x]
@@ -87,7 +82,7 @@ def severity_figure(layout: Layout, baseline: Mapping[str, Cell] | None = None) 
             ax.plot(x, rates, marker="o", color=color, label=row.policy)
             ax.fill_between(x, lows, highs, color=color, alpha=0.2, linewidth=0)
         ax.set_title(group)
-        ran_levels = [level for i, level in enumerate(levels) if any(_ran(row, i) for row in layout.rows)]
+        ran_levels = [level for i, level in enumerate(levels) if any(row.cells[i].ran for row in layout.rows)]
         ticks = [0, *ran_levels] if baseline else ran_levels
         ax.set_xticks(ticks, ["none" if t == 0 else str(t) for t in ticks])
         ax.set_xlabel("Severity level")

@@ -270,10 +270,6 @@ class SeverityTable:
     name: str = "severity"
 
 
-def _evaluated(cell: Cell) -> bool:
-    return bool(cell.n or cell.errors)
-
-
 def severity_table(
     unperturbed: Mapping[str, Sequence[Mapping[str, Any]]],
     perturbed: Mapping[str, Sequence[Mapping[str, Any]]],
@@ -287,7 +283,7 @@ def severity_table(
             for layout in layouts.values()
             for row in layout.rows
             for column, cell in zip(layout.data_columns, row.cells, strict=False)
-            if _evaluated(cell)
+            if cell.ran
         }
     )
     rows = []
