@@ -101,9 +101,15 @@ def run_lockstep(
                 run.fail(exc)
                 finished.append((slot, run.finish(), True))
                 continue
+            try:
+                render = policy.needs_frame(0)
+            except Exception as exc:  # the policy's own failure, as at K = 1
+                run.fail(exc)
+                finished.append((slot, run.finish(), True))
+                continue
             run.policy_s += clock() - t0
             try:
-                run.reset(policy.needs_frame(0))
+                run.reset(render)
             except Exception as exc:
                 run.fail(exc)
             if run.done:
@@ -135,11 +141,16 @@ def run_lockstep(
         for slot in sorted(live):
             held = live[slot]
             held.run.policy_s += seconds
+            if slot not in raised:
+                try:
+                    render = policy.needs_frame(held.run.steps + 1)
+                except Exception as exc:  # the policy's own failure, as at K = 1
+                    raised[slot] = exc
             if slot in raised:
                 held.run.fail(raised[slot])
             else:
                 try:
-                    held.run.advance(actions[slot], policy.needs_frame(held.run.steps + 1))
+                    held.run.advance(actions[slot], render)
                 except NonFiniteActionError as exc:
                     held.run.fail(exc)
                     raised[slot] = exc

@@ -119,6 +119,42 @@ def test_a_non_finite_action_ends_only_its_own_episode(tiny_encoders: TinyEncode
     assert statuses == [("ok", None, STEPS), ("error", "policy: non-finite action", 0), ("ok", None, STEPS)]
 
 
+class _FrameFault:
+    """A real tiny policy whose `needs_frame` raises at one step of every episode."""
+
+    def __init__(self, policy: Any, step: int) -> None:
+        self.policy, self.step = policy, step
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.policy, name)
+
+    def needs_frame(self, step: int) -> bool:
+        if step == self.step:
+            raise RuntimeError(f"needs_frame fault at step {step}")
+        return self.policy.needs_frame(step)
+
+
+@pytest.mark.parametrize("step", [0, 3])
+def test_a_raising_needs_frame_is_a_policy_error_in_lockstep_as_at_k1(step: int, tiny_encoders: TinyEncoders) -> None:
+    """Asking the policy whether it reads the next frame is a policy call: its exception is a policy error (never
+    retried), at the reset and mid-episode, with K = 2 as with K = 1."""
+    inner = _policy("multi_task_dit", tiny_encoders)
+    specs = _episodes(inner, (0,), 2, tiny_encoders.image_size)
+    errors = {}
+    for k in (1, 2):
+        worker = Worker(_FrameFault(inner, step), SUITE, envs_per_worker=k)  # type: ignore[arg-type]
+        try:
+            records = list(InProcessExecutor(worker).run(specs))
+        finally:
+            worker.drop_env()
+        assert not any(is_infrastructure_error(r) for r in records), records
+        errors[k] = sorted((r["key"], r["status"], r["error"], r["steps"]) for r in records)
+    assert errors[2] == errors[1]
+    for _, status, error, steps in errors[1]:
+        assert status == "error" and steps == max(step - 1, 0), error
+        assert error.startswith("policy: ") and f"needs_frame fault at step {step}" in error
+
+
 def test_envs_per_worker_through_the_cli_with_a_pool_and_refused_where_a_policy_cannot_batch(
     tmp_path: Path, tiny_encoders: TinyEncoders
 ) -> None:
