@@ -41,6 +41,33 @@ ENCODER_ARCHITECTURES: dict[str, dict[str, Any]] = {
             "max_position_embeddings": 77,
         },
     },
+    # SmolVLA's backbone: SmolLM2-360M's decoder (SmolVLA keeps its first 16 layers) and SigLIP-B/16 at 512x512,
+    # whose 1,024 patches a pixel shuffle of 4 folds into 64 tokens.
+    "HuggingFaceTB/SmolVLM2-500M-Video-Instruct": {
+        "smolvlm": {
+            "text": {
+                "model_type": "llama",
+                "vocab_size": 49280,
+                "hidden_size": 960,
+                "intermediate_size": 2560,
+                "num_hidden_layers": 32,
+                "num_attention_heads": 15,
+                "num_key_value_heads": 5,
+                "head_dim": 64,
+                "max_position_embeddings": 8192,
+                "rope_theta": 100000.0,
+            },
+            "vision": {
+                "hidden_size": 768,
+                "intermediate_size": 3072,
+                "num_hidden_layers": 12,
+                "num_attention_heads": 12,
+                "image_size": 512,
+                "patch_size": 16,
+            },
+            "scale_factor": 4,
+        }
+    },
     "facebook/dinov2-small": {
         "dinov2": {
             "hidden_size": 384,

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+SMOLVLM_HUB_ID = "HuggingFaceTB/SmolVLM2-500M-Video-Instruct"  # SmolVLA's default backbone
 IMAGE_SIZE = 64  # the tests' image size; TLC-DiT's DINOv2 always gets an 8x8 patch grid
 # The tokenizers' vocabulary: words of LIBERO instructions (others map to <unk>).
 INSTRUCTIONS = (
@@ -99,7 +100,9 @@ def _build_dinov2(folder: Path, image_size: int) -> None:
     Dinov2Model(config).save_pretrained(folder)
 
 
-def _build_smolvlm(folder: Path, image_size: int) -> None:
+def _build_smolvlm(folder: Path, text: dict[str, Any], vision: dict[str, Any], scale_factor: int) -> None:
+    """A SmolVLM folder (config, processor, word-level tokenizer; no weights: SmolVLA builds the VLM from its
+    config when `load_vlm_weights` is off, as untrained and tiny policies have it)."""
     from transformers import (
         SmolVLMConfig,
         SmolVLMImageProcessor,
@@ -119,18 +122,25 @@ def _build_smolvlm(folder: Path, image_size: int) -> None:
             "end_of_utterance_token": "<end_of_utterance>",
         },
     )
+    image_token = tokenizer.convert_tokens_to_ids("<image>")
+    config = SmolVLMConfig(
+        text_config=text, vision_config=vision, scale_factor=scale_factor, image_token_id=image_token
+    )
+    config.save_pretrained(folder)
+    image_size = vision["image_size"]
+    size = {"longest_edge": image_size}
+    images = SmolVLMImageProcessor(do_resize=False, do_image_splitting=False, max_image_size=size, size=size)
+    tokens_per_image = (image_size // vision["patch_size"] // scale_factor) ** 2  # after the pixel shuffle
+    SmolVLMProcessor(images, tokenizer, SmolVLMVideoProcessor(), image_seq_len=tokens_per_image).save_pretrained(folder)
+
+
+def _build_tiny_smolvlm(folder: Path, image_size: int) -> None:
     text = {"model_type": "llama", "vocab_size": 128, "hidden_size": 64, "intermediate_size": 128}
     text |= {"num_hidden_layers": 2, "num_attention_heads": 4, "num_key_value_heads": 2, "head_dim": 16}
     text |= {"pad_token_id": 0}
     vision = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2}
     vision |= {"image_size": image_size, "patch_size": 16}
-    image_token = tokenizer.convert_tokens_to_ids("<image>")
-    SmolVLMConfig(text_config=text, vision_config=vision, scale_factor=2, image_token_id=image_token).save_pretrained(
-        folder
-    )
-    size = {"longest_edge": image_size}
-    images = SmolVLMImageProcessor(do_resize=False, do_image_splitting=False, max_image_size=size, size=size)
-    SmolVLMProcessor(images, tokenizer, SmolVLMVideoProcessor(), image_seq_len=4).save_pretrained(folder)
+    _build_smolvlm(folder, text, vision, scale_factor=2)
 
 
 def build_tiny_encoders(root: Path, image_size: int = IMAGE_SIZE) -> TinyEncoders:
@@ -140,7 +150,7 @@ def build_tiny_encoders(root: Path, image_size: int = IMAGE_SIZE) -> TinyEncoder
     encoders = TinyEncoders(root / "tiny-clip", root / "tiny-dinov2", root / "tiny-smolvlm", image_size)
     _build_clip(encoders.clip, image_size)
     _build_dinov2(encoders.dinov2, image_size)
-    _build_smolvlm(encoders.smolvlm, image_size)
+    _build_tiny_smolvlm(encoders.smolvlm, image_size)
     return encoders
 
 
@@ -213,4 +223,17 @@ def build_real_size_clip(folder: Path, image_size: int = 224) -> Path:
     vision = {"image_size": image_size, "patch_size": 16}  # ViT-B/16: 768 wide, 12 layers (CLIPConfig's defaults)
     CLIPModel(CLIPConfig(text_config=text, vision_config=vision, projection_dim=512)).save_pretrained(folder)
     tokenizer.save_pretrained(folder)
+    return folder
+
+
+def build_real_size_smolvlm(folder: Path) -> Path:
+    """A SmolVLM folder with SmolVLM2-500M's shapes (SmolVLA's default backbone), built offline: SmolVLA built on it
+    has its real shapes and compute (512x512 images, 64 tokens each, the first 16 of 32 layers) with random weights.
+
+    The tokenizer is word-level over LIBERO's words (an instruction is about as many tokens as with the real one).
+    """
+    from tlcbench.policies.param_counts import ENCODER_ARCHITECTURES
+
+    shapes = ENCODER_ARCHITECTURES[SMOLVLM_HUB_ID]["smolvlm"]
+    _build_smolvlm(folder, shapes["text"] | {"pad_token_id": 0}, shapes["vision"], shapes["scale_factor"])
     return folder

@@ -3,11 +3,13 @@
 tlcbench perf                                        # every comparison, small offline policies, ~10 min here
 tlcbench perf --only lazy,lerobot --max-steps 120    # some of them, longer episodes
 tlcbench perf --real-size --only lazy,lerobot        # Multitask DiT at its real size instead (random weights)
+tlcbench perf --real-size --only batch --envs 1,2,4,8,16    # batched inference, Multitask DiT and SmolVLA real size
 tlcbench perf --policy multi_task_dit --checkpoint outputs/train/x/checkpoints/last/pretrained_model
 
 Without `--checkpoint` the policies are built offline at toy size with random weights (`tlcbench.policies.tiny`):
 Multitask DiT with the paper's chunking (2 observations, 8 actions) and SmolVLA with its own (1 observation, 50
-actions). Their inference is a small part of a step, so the ratios measure the harness, not the network.
+actions). Their inference is a small part of a step, so the ratios measure the harness, not the network. With
+`--real-size`, Multitask DiT has CLIP-B/16's shapes, and for the batch section SmolVLA has SmolVLM2-500M's.
 """
 
 from __future__ import annotations
@@ -30,6 +32,18 @@ BUDGET_MS = 5.0  # per 224x224 frame, for perturbations that run every step
 TARGETS = {"harness": 1.03, "lerobot": 3.0, "workers": 1.8, "batch": 2.0}
 PAPER_CHUNKING = {"n_obs_steps": 2, "horizon": 16, "n_action_steps": 8}
 SMOLVLA_CHUNKING = {"chunk_size": 50, "n_action_steps": 50}
+SMOLVLA_REAL_SIZE = "SmolVLA, real size (SmolVLM2-500M shapes, 512x512)"  # measured in the batch section only
+
+
+def _parse_envs(envs: str) -> tuple[int, ...]:
+    """The K values of the batch section, K = 1 (the baseline) first."""
+    try:
+        values = {int(v) for v in envs.split(",") if v.strip()}
+    except ValueError:
+        values = set()
+    if not values or min(values) < 1:
+        fail(f"--envs must be a comma-separated list of integers >= 1 (e.g. 1,2,4,8), got {envs!r}")
+    return tuple(sorted(values | {1}))
 
 
 def _parse_sections(only: str) -> list[str]:
@@ -80,9 +94,14 @@ def _observation_table(console: Any, frames: int, size: int) -> None:
     console.print(f"slowest: {worst[0]} level {worst[1]} at {worst[2]:.2f} ms")
 
 
-def _build_policies(root: Path, size: int, real_size: bool) -> dict[str, tuple[str, Path]]:
+def _build_policies(root: Path, size: int, real_size: bool, sections: list[str]) -> dict[str, tuple[str, Path]]:
     """Label -> (registry name, checkpoint folder) of the offline policies the comparisons use."""
-    from tlcbench.policies.tiny import build_real_size_clip, build_tiny_encoders, save_untrained
+    from tlcbench.policies.tiny import (
+        build_real_size_clip,
+        build_real_size_smolvlm,
+        build_tiny_encoders,
+        save_untrained,
+    )
 
     if real_size:
         from tlcbench.bench.registry import POLICIES
@@ -92,7 +111,16 @@ def _build_policies(root: Path, size: int, real_size: bool) -> dict[str, tuple[s
             image_size=size, device="cpu", vision_encoder_name=str(clip), text_encoder_name=str(clip), **PAPER_CHUNKING
         )
         label = "Multitask DiT, real size (CLIP-B/16 shapes), n_obs 2 / n_action 8"
-        return {label: ("multi_task_dit", policy.save_pretrained(root / "mtdit-real"))}
+        policies = {label: ("multi_task_dit", policy.save_pretrained(root / "mtdit-real"))}
+        del policy
+        if "batch" in sections:
+            vlm = build_real_size_smolvlm(root / "smolvlm2-500m")
+            smolvla = POLICIES.get("smolvla").untrained(
+                image_size=size, device="cpu", vlm_model_name=str(vlm), **SMOLVLA_CHUNKING
+            )
+            label = f"{SMOLVLA_REAL_SIZE}, n_obs 1 / n_action 50"
+            policies[label] = ("smolvla", smolvla.save_pretrained(root / "smolvla-real"))
+        return policies
     encoders = build_tiny_encoders(root / "encoders", image_size=size)
     return {
         "Multitask DiT, tiny, n_obs 2 / n_action 8": (
@@ -121,6 +149,9 @@ def perf(
         bool, typer.Option(help="Time Multitask DiT at its real size (random weights) instead of the tiny policies.")
     ] = False,
     frames: Annotated[int, typer.Option(help="Frames timed per observation perturbation and level.")] = 50,
+    envs: Annotated[
+        str, typer.Option(help="Episodes in lockstep (K) the batch section compares with K = 1, comma-separated.")
+    ] = "1,2,4,8",
     size: ImageSizeOption = 224,
     seed: Annotated[int, typer.Option(help="Seed of the actions and episodes.")] = 0,
 ) -> None:
@@ -132,6 +163,7 @@ def perf(
     from tlcbench.policies.lerobot_checkpoint import quiet_loading
 
     sections = _parse_sections(only)
+    lockstep = _parse_envs(envs)
     for name, value, low in (("episodes", episodes, 1), ("max-steps", max_steps, 1), ("repeats", repeats, 1),
                              ("frames", frames, 1), ("size", size, 16)):  # fmt: skip
         if value < low:
@@ -169,15 +201,20 @@ def perf(
     with tempfile.TemporaryDirectory(prefix="tlcbench-perf-") as tmp:
         if checkpoint is None:
             with quiet_loading():
-                policies = _build_policies(Path(tmp), size, real_size)
+                policies = _build_policies(Path(tmp), size, real_size, sections)
         else:
             policies = {f"{policy} ({checkpoint})": (policy, Path(checkpoint))}
-        _run_policy_sections(console, setup, sections, policies, results)
+        _run_policy_sections(console, setup, sections, policies, results, lockstep)
     _summary(console, results)
 
 
 def _run_policy_sections(
-    console: Any, setup: Any, sections: list[str], policies: dict[str, tuple[str, Path]], results: dict
+    console: Any,
+    setup: Any,
+    sections: list[str],
+    policies: dict[str, tuple[str, Path]],
+    results: dict,
+    lockstep: tuple[int, ...],
 ) -> None:
     from tlcbench.bench.executors import build_policy
     from tlcbench.bench.tools import perf as measure
@@ -185,7 +222,7 @@ def _run_policy_sections(
     # The comparisons that rest on the paper's chunking: the first policy (tiny Multitask DiT, or the user's).
     paper_label, (paper_name, paper_checkpoint) = next(iter(policies.items()))
     for label, (name, folder) in policies.items():
-        if "lazy" in sections:
+        if "lazy" in sections and not label.startswith(SMOLVLA_REAL_SIZE):
             live = build_policy(name, str(folder))
             try:
                 comparison = measure.lazy_vs_eager(setup, live, label)
@@ -200,7 +237,7 @@ def _run_policy_sections(
             _print_comparison(console, comparison)
     if "batch" in sections:
         for label, (name, folder) in policies.items():
-            for comparison in measure.batch_scaling(setup, name, folder):
+            for comparison in measure.batch_scaling(setup, name, folder, lockstep):
                 comparison.notes["policy"] = label
                 results.setdefault("batch", []).append(comparison)
                 _print_comparison(console, comparison)
@@ -237,10 +274,11 @@ def _summary(console: Any, results: dict[str, list[Any]]) -> None:
             best[comparison.notes["policy"]] = comparison
     for policy, comparison in best.items():
         target = ""
-        if "real size" in policy:
+        if policy.startswith("Multitask DiT, real size"):  # the issue's goal is for this one
             target = f" (target >= x2: {'met' if comparison.ratio >= TARGETS['batch'] else 'MISSED'})"
         lines.append(f"batched inference, {policy}: best {comparison.candidate} x{comparison.ratio:.2f} episodes/hour"
-                     f"{target}; outcomes differing from 1 env: {comparison.notes['outcomes_differing']}")  # fmt: skip
+                     f"{target}; outcomes differing from 1 env: {comparison.notes['outcomes_differing']}, largest "
+                     f"action difference {comparison.notes['largest_action_difference']}")  # fmt: skip
     if lines:
         console.print("\nsummary (medians over repeats):")
         for line in lines:

@@ -10,6 +10,7 @@ PNG images by default (no FFmpeg needed to read them back); `--videos` stores MP
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -59,8 +60,9 @@ def info(
 
     from tlcbench.bench.registry import POLICIES, PluginLoadError, UnknownNameError
     from tlcbench.policies.lerobot_adapter import LeRobotPolicy
-    from tlcbench.policies.lerobot_checkpoint import check_encoders_reachable
+    from tlcbench.policies.lerobot_checkpoint import check_encoders_reachable, quiet_loading
     from tlcbench.policies.param_counts import ENCODER_ARCHITECTURES, count_parameters, random_weight_encoders
+    from tlcbench.policies.tiny import SMOLVLM_HUB_ID, build_real_size_smolvlm
 
     try:
         cls = POLICIES.get(name)
@@ -79,10 +81,13 @@ def info(
         try:
             config = cls.untrained_config()
             check_encoders_reachable(config, skip=ENCODER_ARCHITECTURES)  # the known ones are built randomly
-            # Meta tensors: real shapes, no memory and no initialisation cost.
-            with random_weight_encoders(), torch.device("meta"):
-                model = get_policy_class(config.type)(config)
-        except Exception as exc:  # e.g. SmolVLA's VLM config is only on the hub
+            with tempfile.TemporaryDirectory(prefix="tlcbench-info-") as tmp:
+                if getattr(config, "vlm_model_name", None) == SMOLVLM_HUB_ID:  # SmolVLA builds its VLM from a config
+                    config.vlm_model_name = str(build_real_size_smolvlm(Path(tmp) / "smolvlm"))
+                # Meta tensors: real shapes, no memory and no initialisation cost.
+                with quiet_loading(), random_weight_encoders(), torch.device("meta"):
+                    model = get_policy_class(config.type)(config)
+        except Exception as exc:  # e.g. a VLM whose config is only on the hub
             reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             fail(f"cannot build '{name}' offline ({reason}); pass --checkpoint")
         source = "LIBERO features (2 cameras 224x224, state 8, action 7), paper defaults, random weights"

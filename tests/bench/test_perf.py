@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 from pathlib import Path
 
@@ -39,13 +40,18 @@ def test_perf_compares_the_harness_and_lazy_rendering_on_real_episodes(tmp_path:
 
 
 def test_perf_measures_batched_inference_for_every_k_and_counts_differing_outcomes(tmp_path: Path) -> None:
-    done = _run("--only", "batch", "--max-steps", "8", "--repeats", "1", "--size", "64", cwd=tmp_path)
+    done = _run("--only", "batch", "--max-steps", "8", "--repeats", "1", "--size", "64", "--envs", "4,2",
+                cwd=tmp_path)  # fmt: skip
     assert done.returncode == 0, done.stderr
     out = done.stdout
-    for k in (2, 4, 8):
+    for k in (2, 4):
         assert f"{k} episodes in lockstep vs 1" in out
-    # The tiny policies batch without changing an outcome (8 episodes each).
-    assert out.count("outcomes_differing=0") == 6 and "episodes=8" in out
+    assert "8 episodes in lockstep" not in out
+    # The tiny policies batch without changing an outcome (4 episodes each); their actions move by float noise.
+    assert out.count("outcomes_differing=0") == 4 and "episodes=4" in out
+    differences = [float(v.split()[0]) for v in re.findall(r"largest_action_difference=(\S+)", out)]
+    assert len(differences) == 4 and max(differences) < 1e-4, differences
+    assert out.count("policy_s_per_episode=") == 4 and "(1 env: " in out
     assert "batched inference, Multitask DiT, tiny" in out.split("summary")[1]
 
 
@@ -55,6 +61,8 @@ def test_perf_measures_batched_inference_for_every_k_and_counts_differing_outcom
         (["--only", "lazy,speed"], "valid: all or observation, harness, lazy, lerobot, workers, batch"),
         (["--size", "70"], "multiple of 16"),
         (["--repeats", "0"], "--repeats must be at least 1"),
+        (["--envs", "1,two"], "--envs must be a comma-separated list of integers >= 1"),
+        (["--envs", "0,2"], "--envs must be a comma-separated list of integers >= 1"),
         (["--checkpoint", "somewhere"], "--checkpoint goes with --policy"),
         (["--policy", "multi_task_dt", "--checkpoint", "x"], "multi_task_dit"),
         (["--suite", "libero_spacial"], "libero_spatial"),

@@ -131,12 +131,18 @@ def test_lerobot_resolves_tlc_dit_like_its_own_policies() -> None:
         TLCDiTConfig(local_image_size=0)
 
 
-@pytest.mark.parametrize(("name", "low", "high"), [("multi_task_dit", 0.24e9, 0.26e9), ("tlc_dit", 0.28e9, 0.30e9)])
+@pytest.mark.parametrize(
+    ("name", "low", "high"),
+    [("multi_task_dit", 0.24e9, 0.26e9), ("tlc_dit", 0.28e9, 0.30e9), ("smolvla", 0.449e9, 0.451e9)],
+)
 def test_policies_info_counts_the_paper_sizes(name: str, low: float, high: float) -> None:
+    """SmolVLA: 0.45B as published, its ~100M action expert trainable, the VLM (16 of SmolVLM2-500M's layers)
+    frozen; the others as the paper's Table 1."""
     result = CliRunner().invoke(app, ["policies", "info", name])
     assert result.exit_code == 0, result.output
     lines = result.stdout.splitlines()
     total = int(lines[0].split(": ")[1].split(" ")[0].replace(",", ""))
     trainable, frozen = (int(line.split()[1].replace(",", "")) for line in lines[1:3])
     assert low < total < high and trainable + frozen == total
-    assert frozen == (63_165_952 if name == "multi_task_dit" else 63_165_952 + 22_056_576)  # CLIP text (+ DINOv2)
+    clip_text, dinov2, smolvlm = 63_165_952, 22_056_576, 350_165_184
+    assert frozen == {"multi_task_dit": clip_text, "tlc_dit": clip_text + dinov2, "smolvla": smolvlm}[name]
