@@ -390,18 +390,19 @@ class _ActionLog:
         return actions
 
 
-def _largest_difference(a: dict[Any, list[np.ndarray]], b: dict[Any, list[np.ndarray]]) -> float:
+def _largest_difference(a: dict[Any, list[np.ndarray]], b: dict[Any, list[np.ndarray]]) -> tuple[float, int]:
     """The largest absolute difference between the actions two runs of the same episodes took (inf where an
-    episode took another number of steps or ran in one of them only)."""
+    episode took another number of steps or ran in one of them only), and how many actions were compared."""
     if a.keys() != b.keys():
-        return float("inf")
-    worst = 0.0
+        return float("inf"), 0
+    worst, compared = 0.0, 0
     for key, actions in a.items():
         if len(actions) != len(b[key]):
-            return float("inf")
+            return float("inf"), 0
         if actions:
             worst = max(worst, float(np.max(np.abs(np.stack(actions) - np.stack(b[key])))))
-    return worst
+            compared += len(actions)
+    return worst, compared
 
 
 def batch_scaling(
@@ -446,10 +447,12 @@ def batch_scaling(
     comparisons = []
     for k in envs[1:]:
         differing = sum(outcomes[k][key] != outcome for key, outcome in base.items())
+        largest, compared = _largest_difference(actions[envs[0]], actions[k])
         notes = {
             "episodes": len(specs),
             "outcomes_differing": differing,
-            "largest_action_difference": f"{_largest_difference(actions[envs[0]], actions[k]):.1e}",
+            "largest_action_difference": f"{largest:.1e}",
+            "actions_compared": compared,
         }
         for part, value in seconds[k].items():
             notes[f"{part}_per_episode"] = f"{value:.2f} (1 env: {seconds[envs[0]][part]:.2f})"

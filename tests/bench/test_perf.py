@@ -51,6 +51,7 @@ def test_perf_measures_batched_inference_for_every_k_and_counts_differing_outcom
     assert out.count("outcomes_differing=0") == 4 and "episodes=4" in out
     differences = [float(v.split()[0]) for v in re.findall(r"largest_action_difference=(\S+)", out)]
     assert len(differences) == 4 and max(differences) < 1e-4, differences
+    assert out.count("actions_compared=32 ") == 4  # every step of the 4 episodes of 8 steps
     assert out.count("policy_s_per_episode=") == 4 and "(1 env: " in out
     assert "batched inference, Multitask DiT, tiny" in out.split("summary")[1]
 
