@@ -34,6 +34,7 @@ def reproduce(
     from tlcbench.bench.tools.recipes import RecipeError, load_recipe
     from tlcbench.bench.tools.reproduce import (
         StageError,
+        eval_records,
         plan_stages,
         reproduction_tables,
         run_stages,
@@ -66,7 +67,8 @@ def reproduce(
         raise typer.Exit(STAGE_FAILED) from None
     tables_dir = out / "tables"
     tables_dir.mkdir(parents=True, exist_ok=True)
-    tables = reproduction_tables(plan, stages)
+    runs = eval_records(stages)
+    tables = reproduction_tables(runs)
     for table in tables:
         for fmt in ("md", "csv"):
             (tables_dir / f"{table.name}.{fmt}").write_text(render_reproduction(table, fmt))
@@ -77,7 +79,7 @@ def reproduce(
         }
         typer.echo(f"\n{title[table.name]} ({tables_dir / table.name}.md)\n")
         typer.echo(render_reproduction(table, "md"))
-    severity = severity_outputs(plan, stages, tables)
+    severity = severity_outputs(plan, runs, tables)
     if severity is not None:
         table, figure = severity
         for fmt in ("md", "csv"):

@@ -50,6 +50,7 @@ __all__ = [
     "Stage",
     "StageError",
     "checkpoint_of",
+    "eval_records",
     "plan_stages",
     "reproduction_tables",
     "run_stages",
@@ -385,7 +386,8 @@ def run_stages(stages: list[Stage], out: Path, *, echo: Callable[[str], None], l
 Runs = dict[str, dict[str, dict[int, list[dict[str, Any]]]]]  # table -> policy -> seed -> episode records
 
 
-def _eval_records(stages: list[Stage]) -> Runs:
+def eval_records(stages: list[Stage]) -> Runs:
+    """The records of the eval stages, by table, policy and seed (read once for every table)."""
     from tlcbench.reports.records import load_records
 
     runs: Runs = {}
@@ -397,12 +399,11 @@ def _eval_records(stages: list[Stage]) -> Runs:
     return runs
 
 
-def reproduction_tables(recipe: Recipe, stages: list[Stage]) -> list[ReproductionTable]:
+def reproduction_tables(runs: Runs) -> list[ReproductionTable]:
     """Table 2 and (when the recipe evaluates them) Table 3 and the official variants' table from the eval stages'
-    records; the later tables report each policy's Table 2 seed."""
+    records (`eval_records`); the later tables report each policy's Table 2 seed."""
     from tlcbench.reports.reproduction import reproduction_table
 
-    runs = _eval_records(stages)
     tables = []
     if "table2" in runs:
         tables.append(reproduction_table(runs["table2"], "table2"))
@@ -414,7 +415,7 @@ def reproduction_tables(recipe: Recipe, stages: list[Stage]) -> list[Reproductio
 
 
 def severity_outputs(
-    recipe: Recipe, stages: list[Stage], tables: list[ReproductionTable]
+    recipe: Recipe, runs: Runs, tables: list[ReproductionTable]
 ) -> tuple[SeverityTable, Figure] | None:
     """On our grid (Table 3 by `perturb` and `levels`): success against severity per group, of each policy's
     reported seed, with Table 2's unperturbed episodes as level 0, as a table and a figure."""
@@ -423,7 +424,6 @@ def severity_outputs(
     from tlcbench.reports.reproduction import severity_table
 
     table3 = recipe.evaluation.table3
-    runs = _eval_records(stages)
     if table3 is None or table3.perturb is None or "table3" not in runs or not tables:
         return None
     seeds = {row.policy: row.seed for row in tables[0].rows}
