@@ -108,3 +108,20 @@ def check_libero_features(config: PreTrainedConfig) -> tuple[str, ...]:
         shape = None if action is None else tuple(action.shape)
         raise FeatureMismatchError(f"the policy outputs actions of shape {shape}; LIBERO takes ({LIBERO_ACTION_DIM},)")
     return tuple(LIBERO_CAMERAS[key] for key in images)
+
+
+def synthetic_observation(rng: np.random.Generator, image_size: int, pixels: bool = True) -> dict[str, Any]:
+    """A random but well-formed LIBERO observation, as the suite's env formats it (for policies without a
+    simulator: tests, timing a network alone)."""
+    quat = rng.normal(size=4)
+    observation: dict[str, Any] = {
+        "robot_state": {
+            "eef": {"pos": rng.normal(size=3), "quat": quat / np.linalg.norm(quat), "mat": np.eye(3)},
+            "gripper": {"qpos": rng.uniform(0, 0.04, size=2), "qvel": np.zeros(2)},
+            "joints": {"pos": rng.normal(size=7), "vel": np.zeros(7)},
+        }
+    }
+    if pixels:
+        shape = (image_size, image_size, 3)
+        observation["pixels"] = {name: rng.integers(0, 256, size=shape, dtype=np.uint8) for name in ("image", "image2")}
+    return observation

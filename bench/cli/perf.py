@@ -4,6 +4,7 @@ tlcbench perf                                        # every comparison, small o
 tlcbench perf --only lazy,lerobot --max-steps 120    # some of them, longer episodes
 tlcbench perf --real-size --only lazy,lerobot        # Multitask DiT at its real size instead (random weights)
 tlcbench perf --real-size --only batch --envs 1,2,4,8,16    # batched inference, Multitask DiT and SmolVLA real size
+tlcbench perf --real-size --only plan --envs 1,2,4,8,16     # the same networks' batched plans alone (no simulator)
 tlcbench perf --policy multi_task_dit --checkpoint outputs/train/x/checkpoints/last/pretrained_model
 
 Without `--checkpoint` the policies are built offline at toy size with random weights (`tlcbench.policies.tiny`):
@@ -26,13 +27,13 @@ from tlcbench.bench.cli.options import CheckpointOption, ImageSizeOption, SuiteO
 
 __all__ = ["register"]
 
-SECTIONS = ("observation", "harness", "lazy", "lerobot", "workers", "batch")
+SECTIONS = ("observation", "harness", "lazy", "lerobot", "workers", "batch", "plan")
 BUDGET_MS = 5.0  # per 224x224 frame, for perturbations that run every step
 # The issue's targets on a 2-core machine.
 TARGETS = {"harness": 1.03, "lerobot": 3.0, "workers": 1.8, "batch": 2.0}
 PAPER_CHUNKING = {"n_obs_steps": 2, "horizon": 16, "n_action_steps": 8}
 SMOLVLA_CHUNKING = {"chunk_size": 50, "n_action_steps": 50}
-SMOLVLA_REAL_SIZE = "SmolVLA, real size (SmolVLM2-500M shapes, 512x512)"  # measured in the batch section only
+SMOLVLA_REAL_SIZE = "SmolVLA, real size (SmolVLM2-500M shapes, 512x512)"  # in the batch and plan sections only
 
 
 def _parse_envs(envs: str) -> tuple[int, ...]:
@@ -113,7 +114,7 @@ def _build_policies(root: Path, size: int, real_size: bool, sections: list[str])
         label = "Multitask DiT, real size (CLIP-B/16 shapes), n_obs 2 / n_action 8"
         policies = {label: ("multi_task_dit", policy.save_pretrained(root / "mtdit-real"))}
         del policy
-        if "batch" in sections:
+        if {"batch", "plan"} & set(sections):
             vlm = build_real_size_smolvlm(root / "smolvlm2-500m")
             smolvla = POLICIES.get("smolvla").untrained(
                 image_size=size, device="cpu", vlm_model_name=str(vlm), **SMOLVLA_CHUNKING
@@ -196,7 +197,7 @@ def perf(
     if "harness" in sections:
         results["harness"] = [measure.harness_vs_bare_loop(setup)]
         _print_comparison(console, results["harness"][0])
-    if not {"lazy", "lerobot", "workers", "batch"} & set(sections):
+    if not {"lazy", "lerobot", "workers", "batch", "plan"} & set(sections):
         return
     with tempfile.TemporaryDirectory(prefix="tlcbench-perf-") as tmp:
         if checkpoint is None:
@@ -241,6 +242,11 @@ def _run_policy_sections(
                 comparison.notes["policy"] = label
                 results.setdefault("batch", []).append(comparison)
                 _print_comparison(console, comparison)
+    if "plan" in sections:
+        for label, (name, folder) in policies.items():
+            for comparison in _plan_comparisons(label, name, folder, setup, lockstep):
+                results.setdefault("plan", []).append(comparison)
+                _print_comparison(console, comparison)
     if "workers" in sections:
         live = build_policy(paper_name, str(paper_checkpoint))  # the identity names its checkpoint's digest
         identity = live.identity
@@ -249,6 +255,27 @@ def _run_policy_sections(
         comparison.notes["policy"] = paper_label
         results["workers"] = [comparison]
         _print_comparison(console, comparison)
+
+
+def _plan_comparisons(label: str, name: str, folder: Path, setup: Any, lockstep: tuple[int, ...]) -> list[Any]:
+    """Seconds per episode of one batched plan of K episodes against one (no simulator: the network alone)."""
+    from tlcbench.bench.executors import build_policy
+    from tlcbench.bench.tools.perf import Comparison
+    from tlcbench.bench.tools.perf_plan import plan_device, plan_seconds
+
+    live = build_policy(name, str(folder))
+    try:
+        if not getattr(live, "batches", False):
+            fail(f"--only plan: policy '{name}' plans one episode at a time (it cannot batch)")
+        seconds = plan_seconds(live, lockstep, setup.image_size, setup.repeats, setup.seed)
+        device = plan_device(live)
+    finally:
+        live.close()
+    return [
+        Comparison(f"one plan of {k} episodes in one call vs 1", "1 episode", f"{k} episodes", tuple(seconds[1]),
+                   tuple(seconds[k]), unit="s per episode", notes={"device": device, "policy": label})
+        for k in lockstep[1:]
+    ]  # fmt: skip
 
 
 def _summary(console: Any, results: dict[str, list[Any]]) -> None:
@@ -279,6 +306,14 @@ def _summary(console: Any, results: dict[str, list[Any]]) -> None:
         lines.append(f"batched inference, {policy}: best {comparison.candidate} x{comparison.ratio:.2f} episodes/hour"
                      f"{target}; outcomes differing from 1 env: {comparison.notes['outcomes_differing']}, largest "
                      f"action difference {comparison.notes['largest_action_difference']}")  # fmt: skip
+    fastest: dict[str, Any] = {}
+    for comparison in results.get("plan", []):
+        policy = comparison.notes["policy"]
+        if comparison.ratio > getattr(fastest.get(policy), "ratio", 0.0):
+            fastest[policy] = comparison
+    for policy, comparison in fastest.items():
+        lines.append(f"batched planning alone, {policy}: best {comparison.candidate} x{comparison.ratio:.2f} per "
+                     f"episode on {comparison.notes['device']}")  # fmt: skip
     if lines:
         console.print("\nsummary (medians over repeats):")
         for line in lines:

@@ -56,10 +56,21 @@ def test_perf_measures_batched_inference_for_every_k_and_counts_differing_outcom
     assert "batched inference, Multitask DiT, tiny" in out.split("summary")[1]
 
 
+def test_perf_times_batched_plans_alone_without_a_simulator(tmp_path: Path) -> None:
+    done = _run("--only", "plan", "--repeats", "1", "--size", "64", "--envs", "3", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    out = done.stdout
+    for policy in ("Multitask DiT, tiny, n_obs 2 / n_action 8", "SmolVLA, tiny, n_obs 1 / n_action 50"):
+        assert f"device=cpu  policy={policy}" in out
+        assert f"batched planning alone, {policy}: best 3 episodes x" in out.split("summary")[1]
+    assert out.count("one plan of 3 episodes in one call vs 1") == 2 and "s per episode" in out
+    assert "in lockstep" not in out
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--only", "lazy,speed"], "valid: all or observation, harness, lazy, lerobot, workers, batch"),
+        (["--only", "lazy,speed"], "valid: all or observation, harness, lazy, lerobot, workers, batch, plan"),
         (["--size", "70"], "multiple of 16"),
         (["--repeats", "0"], "--repeats must be at least 1"),
         (["--envs", "1,two"], "--envs must be a comma-separated list of integers >= 1"),

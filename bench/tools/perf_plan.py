@@ -1,0 +1,58 @@
+"""Batched planning alone, without a simulator: the seconds per episode of one plan of K fresh episodes made in
+one `act_batch` call, on whatever device the policy runs on (CUDA when present).
+
+It bounds what `--envs-per-worker K` can gain and imports no LIBERO, so it also runs where LIBERO cannot (a GPU
+machine without its assets)::
+
+    seconds = plan_seconds(policy, (1, 2, 4, 8), image_size=224, repeats=3)   # {K: [s per episode, ...]}
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from tlcbench.policies.base import TaskInfo
+from tlcbench.policies.libero_contract import synthetic_observation
+from tlcbench.policies.tiny import INSTRUCTIONS
+
+__all__ = ["plan_device", "plan_seconds"]
+
+TASK = TaskInfo("libero_object", 0, "synthetic", INSTRUCTIONS[0])
+
+
+def plan_device(policy: Any) -> str:
+    """The device the policy's network runs on ("cpu", "cuda:0", ...)."""
+    return str(next(policy.policy.parameters()).device)
+
+
+def _synchronised() -> None:
+    import torch
+
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()  # a GPU call returns before its work is done
+
+
+def plan_seconds(
+    policy: Any, envs: tuple[int, ...], image_size: int, repeats: int, seed: int = 0
+) -> dict[int, list[float]]:
+    """Per K of `envs`, `repeats` measurements of the seconds per episode of planning K fresh episodes at once
+    (K = 1 through the one-episode path); the order of the K alternates between repeats, after one warm-up plan."""
+    observation = synthetic_observation(np.random.default_rng(seed), image_size)
+
+    def plan(k: int, repeat: int) -> float:
+        states = [policy.begin_episode(np.random.SeedSequence([seed, repeat, i]), TASK) for i in range(k)]
+        _synchronised()
+        start = time.perf_counter()
+        policy.act_batch(states, [observation] * k, [TASK.instruction] * k)
+        _synchronised()
+        return (time.perf_counter() - start) / k
+
+    plan(1, repeats)  # first call, untimed: lazy initialisation, caches
+    seconds: dict[int, list[float]] = {k: [] for k in envs}
+    for repeat in range(repeats):
+        for k in envs if repeat % 2 == 0 else tuple(reversed(envs)):
+            seconds[k].append(plan(k, repeat))
+    return seconds
