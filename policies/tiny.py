@@ -230,7 +230,7 @@ def build_real_size_smolvlm(folder: Path) -> Path:
     """A SmolVLM folder with SmolVLM2-500M's shapes (SmolVLA's default backbone), built offline: SmolVLA built on it
     has its real shapes and compute (512x512 images, 64 tokens each, the first 16 of 32 layers) with random weights.
 
-    The tokenizer is word-level over LIBERO's words (an instruction is about as many tokens as with the real one).
+    The tokenizer is word-level over LIBERO's words, not SmolVLM's BPE: an instruction's token count may differ.
     """
     from tlcbench.policies.param_counts import ENCODER_ARCHITECTURES
 

@@ -10,7 +10,7 @@ tlcbench perf --policy multi_task_dit --checkpoint outputs/train/x/checkpoints/l
 Without `--checkpoint` the policies are built offline at toy size with random weights (`tlcbench.policies.tiny`):
 Multitask DiT with the paper's chunking (2 observations, 8 actions) and SmolVLA with its own (1 observation, 50
 actions). Their inference is a small part of a step, so the ratios measure the harness, not the network. With
-`--real-size`, Multitask DiT has CLIP-B/16's shapes, and for the batch section SmolVLA has SmolVLM2-500M's.
+`--real-size`, Multitask DiT has CLIP-B/16's shapes, and for the batch and plan sections SmolVLA has SmolVLM2-500M's.
 """
 
 from __future__ import annotations
@@ -151,7 +151,7 @@ def perf(
     ] = False,
     frames: Annotated[int, typer.Option(help="Frames timed per observation perturbation and level.")] = 50,
     envs: Annotated[
-        str, typer.Option(help="Episodes in lockstep (K) the batch section compares with K = 1, comma-separated.")
+        str, typer.Option(help="Episodes (K) the batch and plan sections compare with K = 1, comma-separated.")
     ] = "1,2,4,8",
     size: ImageSizeOption = 224,
     seed: Annotated[int, typer.Option(help="Seed of the actions and episodes.")] = 0,
@@ -219,6 +219,7 @@ def _run_policy_sections(
 ) -> None:
     from tlcbench.bench.executors import build_policy
     from tlcbench.bench.tools import perf as measure
+    from tlcbench.bench.tools.perf_batch import batch_scaling
 
     # The comparisons that rest on the paper's chunking: the first policy (tiny Multitask DiT, or the user's).
     paper_label, (paper_name, paper_checkpoint) = next(iter(policies.items()))
@@ -238,7 +239,7 @@ def _run_policy_sections(
             _print_comparison(console, comparison)
     if "batch" in sections:
         for label, (name, folder) in policies.items():
-            for comparison in measure.batch_scaling(setup, name, folder, lockstep):
+            for comparison in batch_scaling(setup, name, folder, lockstep):
                 comparison.notes["policy"] = label
                 results.setdefault("batch", []).append(comparison)
                 _print_comparison(console, comparison)
