@@ -11,6 +11,11 @@ Sampling noise (the diffusion and flow-matching draws) comes from each episode's
 
     with episode_noise([generator_a, generator_b]):
         actions = policy.select_action(batch_of_two)   # row 0 drawn from generator_a, row 1 from generator_b
+
+On the CPU a vision tower runs once per episode inside a batched plan (`per_episode_calls`): it is compute-bound
+there, so a batch saves nothing, and a large one costs more per image (measured on 2 cores with CLIP-B/16:
+~160 ms an image at one episode's 4 images, ~290 ms at 16 episodes' 64, whose activations of hundreds of MB
+glibc maps afresh, page by page, on every call). Each episode's call is then the very call it makes alone.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from collections import deque
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-__all__ = ["episode_noise", "merged_batch", "merged_queues", "split_queues"]
+__all__ = ["episode_noise", "merged_batch", "merged_queues", "per_episode_calls", "split_queues"]
 
 
 @contextlib.contextmanager
@@ -65,6 +70,40 @@ def episode_noise(generators: Sequence[Any]) -> Iterator[None]:
         yield
     finally:
         torch.randn, torch.randn_like, torch.normal = randn, randn_like, normal
+
+
+@contextlib.contextmanager
+def per_episode_calls(calls: Sequence[tuple[Any, str]], episodes: int) -> Iterator[None]:
+    """Inside: each `getattr(owner, name)` of `calls` (a module's `forward`, a method) given a CPU tensor whose
+    leading dimension is a multiple of `episodes` runs once per episode, on that episode's rows, and returns the
+    outputs (tensors) concatenated in order.
+
+    The rows must be episode-major (episode 0's rows first, each episode as many), as batches merged by
+    `merged_batch` are. Other calls (a GPU tensor, where a batch pays; another leading dimension) are left whole.
+    """
+    import torch
+
+    def sliced(call: Any) -> Any:
+        def run(rows: Any, *args: Any, **kwargs: Any) -> Any:
+            whole = not isinstance(rows, torch.Tensor) or rows.device.type != "cpu"
+            if whole or episodes < 2 or rows.dim() == 0 or rows.shape[0] % episodes:
+                return call(rows, *args, **kwargs)
+            return torch.cat([call(part, *args, **kwargs) for part in rows.chunk(episodes)])
+
+        return run
+
+    unique = {(id(owner), name): (owner, name) for owner, name in calls}.values()  # wrapped twice, sliced twice
+    own = [(owner, name, vars(owner).get(name)) for owner, name in unique]  # an attribute of the instance, or None
+    for owner, name, _ in own:
+        setattr(owner, name, sliced(getattr(owner, name)))
+    try:
+        yield
+    finally:
+        for owner, name, before in reversed(own):
+            if before is None:
+                delattr(owner, name)  # the class's method shows through again
+            else:
+                setattr(owner, name, before)
 
 
 def merged_queues(queues: Sequence[dict[str, deque[Any]]]) -> dict[str, deque[Any]]:

@@ -26,7 +26,13 @@ from typing import Any, ClassVar, Self
 import numpy as np
 
 from tlcbench.policies.base import PolicyIdentity, TaskInfo
-from tlcbench.policies.batching import episode_noise, merged_batch, merged_queues, split_queues
+from tlcbench.policies.batching import (
+    episode_noise,
+    merged_batch,
+    merged_queues,
+    per_episode_calls,
+    split_queues,
+)
 from tlcbench.policies.lerobot_checkpoint import (
     CheckpointError,
     checkpoint_config,
@@ -249,7 +255,8 @@ class LeRobotPolicy:
             primed = [self._primed(states[i], inputs[i]) for i in planning]
             self.policy._queues = merged_queues(primed)
             batch = merged_batch([inputs[i] for i in planning])
-            with torch.inference_mode(), episode_noise([states[i].generator for i in planning]):
+            towers = per_episode_calls(self._vision_towers(), len(planning))
+            with torch.inference_mode(), episode_noise([states[i].generator for i in planning]), towers:
                 planned = self.postprocessor(self.policy.select_action(batch))
             split_queues(self.policy._queues, primed)
             for row, i in enumerate(planning):
@@ -297,6 +304,11 @@ class LeRobotPolicy:
             populate_queues(queues, self.policy._prepare_batch(dict(batch)), exclude_keys=[ACTION_KEY])
         return queues
 
+    def _vision_towers(self) -> list[tuple[Any, str]]:
+        """The image encoders (owner, method) that a batched plan runs once per episode on the CPU (see
+        `batching.per_episode_calls`); each takes a batch of images, episode-major, as its first argument."""
+        return []
+
     def close(self) -> None:
         self.policy = None
         with contextlib.suppress(Exception):
@@ -309,11 +321,21 @@ class LeRobotPolicy:
 # -- Registry entries --
 
 
+def _clip_towers(policy: Any) -> list[tuple[Any, str]]:
+    """Multitask DiT's CLIP vision encoder (one shared, or one per camera)."""
+    encoder = policy.observation_encoder
+    shared = [encoder.vision_encoder] if encoder.vision_encoder is not None else []
+    return [(tower, "forward") for tower in [*shared, *(encoder.vision_encoders or [])]]
+
+
 class SmolVLAAdapter(LeRobotPolicy):
     """SmolVLA (LeRobot's 0.45B vision-language-action model) from a LeRobot checkpoint."""
 
     name = "smolvla"
     policy_type = "smolvla"
+
+    def _vision_towers(self) -> list[tuple[Any, str]]:
+        return [(self.policy.model.vlm_with_expert, "embed_image")]  # SigLIP and its connector, one camera a call
 
 
 class MultiTaskDiTAdapter(LeRobotPolicy):
@@ -322,6 +344,9 @@ class MultiTaskDiTAdapter(LeRobotPolicy):
     name = "multi_task_dit"
     policy_type = "multi_task_dit"
     config_defaults: ClassVar[dict[str, Any]] = {"horizon": 16, "n_action_steps": 8}  # the paper's LIBERO schedule
+
+    def _vision_towers(self) -> list[tuple[Any, str]]:
+        return _clip_towers(self.policy)
 
 
 class ACTAdapter(LeRobotPolicy):
@@ -344,6 +369,9 @@ class TLCDiTAdapter(LeRobotPolicy):
         from tlcbench.policies.tlc_dit.configuration_tlc_dit import ABLATIONS
 
         return super().untrained_config(image_size, **{**ABLATIONS[cls.name], **overrides})
+
+    def _vision_towers(self) -> list[tuple[Any, str]]:
+        return [*_clip_towers(self.policy), (self.policy.observation_encoder.local_encoder, "forward")]  # + DINOv2
 
     def _check_variant(self, settings: dict[str, Any]) -> None:
         from tlcbench.policies.tlc_dit.configuration_tlc_dit import ABLATIONS, ablation_name
