@@ -219,7 +219,7 @@ def _run_policy_sections(
 ) -> None:
     from tlcbench.bench.executors import build_policy
     from tlcbench.bench.tools import perf as measure
-    from tlcbench.bench.tools.perf_batch import batch_scaling
+    from tlcbench.bench.tools.perf_batch import CannotBatchError, batch_scaling
 
     # The comparisons that rest on the paper's chunking: the first policy (tiny Multitask DiT, or the user's).
     paper_label, (paper_name, paper_checkpoint) = next(iter(policies.items()))
@@ -239,7 +239,11 @@ def _run_policy_sections(
             _print_comparison(console, comparison)
     if "batch" in sections:
         for label, (name, folder) in policies.items():
-            for comparison in batch_scaling(setup, name, folder, lockstep):
+            try:
+                comparisons = batch_scaling(setup, name, folder, lockstep)
+            except CannotBatchError as exc:
+                fail(f"--only batch: {exc}")
+            for comparison in comparisons:
                 comparison.notes["policy"] = label
                 results.setdefault("batch", []).append(comparison)
                 _print_comparison(console, comparison)

@@ -15,9 +15,14 @@ import numpy as np
 
 from tlcbench.bench.registry import SUITES
 from tlcbench.bench.tools.perf import Comparison, PerfSetup
+from tlcbench.bench.tools.perf_plan import timed_plan
 from tlcbench.policies.base import TaskInfo
 
-__all__ = ["batch_scaling"]
+__all__ = ["CannotBatchError", "batch_scaling"]
+
+
+class CannotBatchError(ValueError):
+    """The policy plans one episode at a time: there is no K above 1 to time."""
 
 
 class _ActionLog:
@@ -81,12 +86,16 @@ def batch_scaling(
     policy and simulator seconds.
 
     Every K runs the same max(envs) episodes (init states 0..max-1) on one policy. Before each timing the K envs
-    are built and reset (untimed), so the rates are steady-state ones; they are closed after it, since every env
-    holds its own compiled LIBERO scene (about 1 GB each here).
+    are built and reset and one plan of K synthetic episodes is made (untimed: a batch's first call costs more,
+    its buffers new), so the rates are steady-state ones; the envs are closed after it, since every env holds its
+    own compiled LIBERO scene (about 1 GB each here).
     """
     from tlcbench.bench.executors import InProcessExecutor, Worker, build_policy
 
     policy = build_policy(name, str(checkpoint))
+    if max(envs) > 1 and not getattr(policy, "batches", False):
+        policy.close()
+        raise CannotBatchError(f"policy '{name}' plans one episode at a time (it cannot batch)")
     suite = SUITES.get(setup.suite)
     specs = setup.specs(policy.identity, episodes=max(envs))
     outcomes: dict[int, dict[str, tuple[bool, int]]] = {}
@@ -100,6 +109,7 @@ def batch_scaling(
                 worker = Worker(log, suite, envs_per_worker=k)  # type: ignore[arg-type]
                 try:
                     worker.warm(specs[0])
+                    timed_plan(policy, k, setup.image_size, (setup.seed, r))  # untimed: a batch's first call
                     start = time.perf_counter()
                     records = list(InProcessExecutor(worker).run(specs))
                     rates[k].append(len(records) / (time.perf_counter() - start) * 3600)

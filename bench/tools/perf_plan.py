@@ -18,7 +18,7 @@ from tlcbench.policies.base import TaskInfo
 from tlcbench.policies.libero_contract import synthetic_observation
 from tlcbench.policies.tiny import INSTRUCTIONS
 
-__all__ = ["plan_device", "plan_seconds"]
+__all__ = ["plan_device", "plan_seconds", "timed_plan"]
 
 TASK = TaskInfo("libero_object", 0, "synthetic", INSTRUCTIONS[0])
 
@@ -35,24 +35,26 @@ def _synchronised() -> None:
         torch.cuda.synchronize()  # a GPU call returns before its work is done
 
 
+def timed_plan(policy: Any, k: int, image_size: int, seed: tuple[int, ...] = (0,)) -> float:
+    """The seconds per episode of one plan of `k` fresh episodes (seeded by `seed` and their index) in one
+    `act_batch` call, on synthetic observations."""
+    observation = synthetic_observation(np.random.default_rng(list(seed)), image_size)
+    states = [policy.begin_episode(np.random.SeedSequence([*seed, i]), TASK) for i in range(k)]
+    _synchronised()
+    start = time.perf_counter()
+    policy.act_batch(states, [observation] * k, [TASK.instruction] * k)
+    _synchronised()
+    return (time.perf_counter() - start) / k
+
+
 def plan_seconds(
     policy: Any, envs: tuple[int, ...], image_size: int, repeats: int, seed: int = 0
 ) -> dict[int, list[float]]:
     """Per K of `envs`, `repeats` measurements of the seconds per episode of planning K fresh episodes at once
     (K = 1 through the one-episode path); the order of the K alternates between repeats, after one warm-up plan."""
-    observation = synthetic_observation(np.random.default_rng(seed), image_size)
-
-    def plan(k: int, repeat: int) -> float:
-        states = [policy.begin_episode(np.random.SeedSequence([seed, repeat, i]), TASK) for i in range(k)]
-        _synchronised()
-        start = time.perf_counter()
-        policy.act_batch(states, [observation] * k, [TASK.instruction] * k)
-        _synchronised()
-        return (time.perf_counter() - start) / k
-
-    plan(1, repeats)  # first call, untimed: lazy initialisation, caches
+    timed_plan(policy, 1, image_size, (seed, repeats))  # first call, untimed: lazy initialisation, caches
     seconds: dict[int, list[float]] = {k: [] for k in envs}
     for repeat in range(repeats):
         for k in envs if repeat % 2 == 0 else tuple(reversed(envs)):
-            seconds[k].append(plan(k, repeat))
+            seconds[k].append(timed_plan(policy, k, image_size, (seed, repeat)))
     return seconds

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
 from tlcbench.bench.tools.perf import Comparison, _steady_rate
+from tlcbench.policies.tiny import TinyEncoders, save_untrained
 
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
@@ -86,6 +87,18 @@ def test_perf_refuses_bad_input_in_one_line(args: list[str], message: str) -> No
     assert result.exit_code == 2, result.output
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
+
+
+@pytest.mark.parametrize("section", ["batch", "plan"])
+def test_perf_refuses_to_batch_a_policy_that_plans_one_episode_at_a_time(
+    section: str, tmp_path: Path, tiny_encoders: TinyEncoders
+) -> None:
+    act = save_untrained("act", tmp_path / "act", tiny_encoders)
+    args = ["perf", "--policy", "act", "--checkpoint", str(act), "--only", section, "--envs", "1,2", "--size", "64"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert lines == [f"error: --only {section}: policy 'act' plans one episode at a time (it cannot batch)"]
 
 
 def test_ratios_are_medians_of_per_repeat_ratios_in_the_faster_direction() -> None:
