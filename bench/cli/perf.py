@@ -219,7 +219,8 @@ def _run_policy_sections(
 ) -> None:
     from tlcbench.bench.executors import build_policy
     from tlcbench.bench.tools import perf as measure
-    from tlcbench.bench.tools.perf_batch import CannotBatchError, batch_scaling
+    from tlcbench.bench.tools.perf_batch import batch_scaling
+    from tlcbench.bench.tools.perf_plan import CannotBatchError
 
     # The comparisons that rest on the paper's chunking: the first policy (tiny Multitask DiT, or the user's).
     paper_label, (paper_name, paper_checkpoint) = next(iter(policies.items()))
@@ -249,7 +250,11 @@ def _run_policy_sections(
                 _print_comparison(console, comparison)
     if "plan" in sections:
         for label, (name, folder) in policies.items():
-            for comparison in _plan_comparisons(label, name, folder, setup, lockstep):
+            try:
+                comparisons = _plan_comparisons(label, name, folder, setup, lockstep)
+            except CannotBatchError as exc:
+                fail(f"--only plan: {exc}")
+            for comparison in comparisons:
                 results.setdefault("plan", []).append(comparison)
                 _print_comparison(console, comparison)
     if "workers" in sections:
@@ -266,12 +271,11 @@ def _plan_comparisons(label: str, name: str, folder: Path, setup: Any, lockstep:
     """Seconds per episode of one batched plan of K episodes against one (no simulator: the network alone)."""
     from tlcbench.bench.executors import build_policy
     from tlcbench.bench.tools.perf import Comparison
-    from tlcbench.bench.tools.perf_plan import plan_device, plan_seconds
+    from tlcbench.bench.tools.perf_plan import check_batches, plan_device, plan_seconds
 
     live = build_policy(name, str(folder))
     try:
-        if not getattr(live, "batches", False):
-            fail(f"--only plan: policy '{name}' plans one episode at a time (it cannot batch)")
+        check_batches(live, name)
         seconds = plan_seconds(live, lockstep, setup.image_size, setup.repeats, setup.seed)
         device = plan_device(live)
     finally:

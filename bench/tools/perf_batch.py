@@ -15,14 +15,10 @@ import numpy as np
 
 from tlcbench.bench.registry import SUITES
 from tlcbench.bench.tools.perf import Comparison, PerfSetup
-from tlcbench.bench.tools.perf_plan import timed_plan
+from tlcbench.bench.tools.perf_plan import CannotBatchError, check_batches, timed_plan
 from tlcbench.policies.base import TaskInfo
 
-__all__ = ["CannotBatchError", "batch_scaling"]
-
-
-class CannotBatchError(ValueError):
-    """The policy plans one episode at a time: there is no K above 1 to time."""
+__all__ = ["batch_scaling"]
 
 
 class _ActionLog:
@@ -93,9 +89,12 @@ def batch_scaling(
     from tlcbench.bench.executors import InProcessExecutor, Worker, build_policy
 
     policy = build_policy(name, str(checkpoint))
-    if max(envs) > 1 and not getattr(policy, "batches", False):
-        policy.close()
-        raise CannotBatchError(f"policy '{name}' plans one episode at a time (it cannot batch)")
+    if max(envs) > 1:
+        try:
+            check_batches(policy, name)
+        except CannotBatchError:
+            policy.close()
+            raise
     suite = SUITES.get(setup.suite)
     specs = setup.specs(policy.identity, episodes=max(envs))
     outcomes: dict[int, dict[str, tuple[bool, int]]] = {}

@@ -18,9 +18,19 @@ from tlcbench.policies.base import TaskInfo
 from tlcbench.policies.libero_contract import synthetic_observation
 from tlcbench.policies.tiny import INSTRUCTIONS
 
-__all__ = ["plan_device", "plan_seconds", "timed_plan"]
+__all__ = ["CannotBatchError", "check_batches", "plan_device", "plan_seconds", "timed_plan"]
 
 TASK = TaskInfo("libero_object", 0, "synthetic", INSTRUCTIONS[0])
+
+
+class CannotBatchError(ValueError):
+    """The policy plans one episode at a time: there is no K above 1 to time."""
+
+
+def check_batches(policy: Any, name: str) -> None:
+    """CannotBatchError unless the policy can plan several episodes in one call."""
+    if not getattr(policy, "batches", False):
+        raise CannotBatchError(f"policy '{name}' plans one episode at a time (it cannot batch)")
 
 
 def plan_device(policy: Any) -> str:
