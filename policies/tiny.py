@@ -200,14 +200,36 @@ def tiny_settings(name: str, encoders: TinyEncoders) -> dict[str, Any]:
     return settings
 
 
-def save_untrained(name: str, folder: Path, encoders: TinyEncoders, **overrides: Any) -> Path:
-    """Registry entry `name` built at toy size with random weights, saved as a LeRobot `pretrained_model` folder."""
+def save_untrained(
+    name: str, folder: Path, encoders: TinyEncoders, *, draw_adaln: bool = False, **overrides: Any
+) -> Path:
+    """Registry entry `name` built at toy size with random weights, saved as a LeRobot `pretrained_model` folder;
+    with `draw_adaln`, a Multitask DiT's or TLC-DiT's AdaLN projections drawn too (`without_adaln_zero`)."""
     from importlib.metadata import entry_points
 
     # The entry point itself, not the harness's registry: policies import nothing of tlcbench.bench.
     (entry,) = entry_points(group="tlcbench.policies", name=name)
     settings = tiny_settings(name, encoders) | overrides
-    return entry.load().untrained(image_size=encoders.image_size, **settings).save_pretrained(folder)
+    policy = entry.load().untrained(image_size=encoders.image_size, **settings)
+    return (without_adaln_zero(policy) if draw_adaln else policy).save_pretrained(folder)
+
+
+def without_adaln_zero(policy: Any, seed: int = 0) -> Any:
+    """`policy` (an adapter of Multitask DiT or TLC-DiT) with the AdaLN projections of its DiT blocks drawn as any
+    other Linear of theirs is (PyTorch's default, from `seed`); returns it.
+
+    LeRobot starts them at zero for training (AdaLN-Zero), so untrained, every block's gates are zero and the
+    blocks pass their input through: the actions ignore the observation, and the blocks' arithmetic never reaches
+    them. Timings and batch comparisons of random-weight policies need these weights as a trained policy has them,
+    non-zero.
+    """
+    import torch
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        for block in policy.policy.noise_predictor.transformer_blocks:
+            block.adaLN_modulation[-1].reset_parameters()
+    return policy
 
 
 def build_real_size_clip(folder: Path, image_size: int = 224) -> Path:

@@ -102,6 +102,7 @@ def _build_policies(root: Path, size: int, real_size: bool, sections: list[str])
         build_real_size_smolvlm,
         build_tiny_encoders,
         save_untrained,
+        without_adaln_zero,
     )
 
     if real_size:
@@ -111,6 +112,7 @@ def _build_policies(root: Path, size: int, real_size: bool, sections: list[str])
         policy = POLICIES.get("multi_task_dit").untrained(
             image_size=size, device="cpu", vision_encoder_name=str(clip), text_encoder_name=str(clip), **PAPER_CHUNKING
         )
+        without_adaln_zero(policy)  # else its DiT blocks pass their input through and batch effects cannot show
         label = "Multitask DiT, real size (CLIP-B/16 shapes), n_obs 2 / n_action 8"
         policies = {label: ("multi_task_dit", policy.save_pretrained(root / "mtdit-real"))}
         del policy

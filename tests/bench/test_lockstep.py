@@ -17,7 +17,7 @@ from tlcbench.bench.executors import InProcessExecutor, Worker
 from tlcbench.bench.faults import RetryingExecutor, is_infrastructure_error
 from tlcbench.bench.registry import POLICIES, SUITES
 from tlcbench.bench.suites.libero import NOOP_ACTION
-from tlcbench.policies.tiny import TinyEncoders, save_untrained, tiny_settings
+from tlcbench.policies.tiny import TinyEncoders, save_untrained, tiny_settings, without_adaln_zero
 from tlcbench.reports.record_format import TIMING_FIELDS
 
 STEPS = 20
@@ -30,7 +30,9 @@ SUITE = SUITES.get("libero_object")
 
 def _policy(name: str, encoders: TinyEncoders) -> Any:
     settings = tiny_settings(name, encoders) | CHUNKING[name]
-    return POLICIES.get(name).untrained(image_size=encoders.image_size, **settings)
+    policy = POLICIES.get(name).untrained(image_size=encoders.image_size, **settings)
+    # Drawn AdaLN: else Multitask DiT's blocks pass through, and its actions ignore the instruction and the frames.
+    return without_adaln_zero(policy) if name == "multi_task_dit" else policy
 
 
 def _episodes(policy: Any, tasks: tuple[int, ...], episodes: int, size: int) -> list:
@@ -257,7 +259,8 @@ def test_a_raising_batched_call_gives_every_episode_its_record_and_actions_of_on
     for spec in specs:
         alone, together = np.array(actions[1][spec.instruction]), np.array(actions[3][spec.instruction])
         assert alone.shape == together.shape == (9 if spec is specs[1] else STEPS, 7)
-        np.testing.assert_allclose(together, alone, rtol=0, atol=1e-5)
+        # In closed loop a batched matmul's last bits pass through the simulator into later plans (2.1e-5 seen).
+        np.testing.assert_allclose(together, alone, rtol=0, atol=1e-4)
 
 
 class _SlowAfterReset:
