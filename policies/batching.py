@@ -14,8 +14,9 @@ Sampling noise (the diffusion and flow-matching draws) comes from each episode's
 
 On the CPU a vision tower runs once per episode inside a batched plan (`per_episode_calls`): it is compute-bound
 there, so a batch saves nothing, and a large one costs more per image (measured on 2 cores with CLIP-B/16:
-~160 ms an image at one episode's 4 images, ~290 ms at 16 episodes' 64, likely because activations of hundreds
-of MB come as fresh pages from glibc on every call). Each episode's call is then the very call it makes alone.
+~160 ms an image at one episode's 4 images, ~290 ms at 16 episodes' 64 inside a plan; alone, 136-144 against
+160-167 ms, with ~3 million page faults a call of 64, whose buffers pass glibc's 32 MB limit for reuse; the cause
+is not settled). Each episode's call is then the very call it makes alone.
 """
 
 from __future__ import annotations
