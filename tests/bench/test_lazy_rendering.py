@@ -12,7 +12,7 @@ from tlcbench.bench.episodes import RunSpec
 from tlcbench.bench.registry import POLICIES, SUITES
 from tlcbench.bench.rollout import run_episode
 from tlcbench.bench.suites.libero import LiberoTaskEnv
-from tlcbench.policies.tiny import TinyEncoders, tiny_settings
+from tlcbench.policies.tiny import TinyEncoders, tiny_settings, without_adaln_zero
 
 ACTION = "action"
 STEPS = 24
@@ -64,6 +64,8 @@ def test_lazy_and_eager_rendering_give_the_same_plans_actions_and_outcome(
     size, chunking = tiny_encoders.image_size, dict(CHUNKING[name])
     lazy_frames = chunking.pop("lazy_frames")
     policy = POLICIES.get(name).untrained(image_size=size, **tiny_settings(name, tiny_encoders) | chunking)
+    if name == "multi_task_dit":
+        without_adaln_zero(policy)  # else its blocks pass through and its actions ignore the frames compared
     run = RunSpec(policy=name, checkpoint=None, suite="libero_object", tasks={"libero_object": (0,)}, episodes=1,
                   max_steps=STEPS, image_size=size)  # fmt: skip
     (spec,) = run.expand(SUITES.get("libero_object"), policy.identity)
