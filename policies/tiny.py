@@ -204,7 +204,7 @@ def save_untrained(
     name: str, folder: Path, encoders: TinyEncoders, *, draw_adaln: bool = False, **overrides: Any
 ) -> Path:
     """Registry entry `name` built at toy size with random weights, saved as a LeRobot `pretrained_model` folder;
-    with `draw_adaln`, a Multitask DiT's or TLC-DiT's AdaLN projections drawn too (`without_adaln_zero`)."""
+    with `draw_adaln`, a Multitask DiT's or TLC-DiT's AdaLN projections are drawn too (`without_adaln_zero`)."""
     from importlib.metadata import entry_points
 
     # The entry point itself, not the harness's registry: policies import nothing of tlcbench.bench.
@@ -215,8 +215,8 @@ def save_untrained(
 
 
 def without_adaln_zero(policy: Any, seed: int = 0) -> Any:
-    """`policy` (an adapter of Multitask DiT or TLC-DiT) with the AdaLN projections of its DiT blocks drawn as any
-    other Linear of theirs is (PyTorch's default, from `seed`); returns it.
+    """`policy` with the AdaLN projections of its DiT blocks drawn as any other Linear of theirs is (PyTorch's
+    default, from `seed`); returns it. A policy without a DiT (SmolVLA, ACT) is returned as it is.
 
     LeRobot starts them at zero for training (AdaLN-Zero), so untrained, every block's gates are zero and the
     blocks pass their input through: the actions ignore the observation, and the blocks' arithmetic never reaches
@@ -225,9 +225,10 @@ def without_adaln_zero(policy: Any, seed: int = 0) -> Any:
     """
     import torch
 
+    dit = getattr(policy.policy, "noise_predictor", None)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        for block in policy.policy.noise_predictor.transformer_blocks:
+        for block in getattr(dit, "transformer_blocks", ()):
             block.adaLN_modulation[-1].reset_parameters()
     return policy
 

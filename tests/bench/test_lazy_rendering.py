@@ -64,8 +64,7 @@ def test_lazy_and_eager_rendering_give_the_same_plans_actions_and_outcome(
     size, chunking = tiny_encoders.image_size, dict(CHUNKING[name])
     lazy_frames = chunking.pop("lazy_frames")
     policy = POLICIES.get(name).untrained(image_size=size, **tiny_settings(name, tiny_encoders) | chunking)
-    if name == "multi_task_dit":
-        without_adaln_zero(policy)  # else its blocks pass through and its actions ignore the frames compared
+    without_adaln_zero(policy)  # else Multitask DiT's blocks pass through and its actions ignore the frames compared
     run = RunSpec(policy=name, checkpoint=None, suite="libero_object", tasks={"libero_object": (0,)}, episodes=1,
                   max_steps=STEPS, image_size=size)  # fmt: skip
     (spec,) = run.expand(SUITES.get("libero_object"), policy.identity)

@@ -289,8 +289,7 @@ def _differences(ours: Trace, theirs: Trace, needs_frame: Callable[[int], bool])
 @pytest.mark.parametrize("name", list(CHUNKING))
 def test_tlcbench_sees_and_does_what_lerobot_eval_does(name: str, tiny_encoders: TinyEncoders, tmp_path: Path) -> None:
     # Drawn AdaLN: else Multitask DiT's blocks pass through and its actions would ignore what it sees.
-    drawn = name == "multi_task_dit"
-    checkpoint = save_untrained(name, tmp_path / "ckpt", tiny_encoders, draw_adaln=drawn, **CHUNKING[name])
+    checkpoint = save_untrained(name, tmp_path / "ckpt", tiny_encoders, draw_adaln=True, **CHUNKING[name])
     size = tiny_encoders.image_size
     ours = _run_tlcbench(name, checkpoint, size, tmp_path / "run")
     theirs = _run_lerobot(checkpoint, size, ours)

@@ -30,9 +30,8 @@ SUITE = SUITES.get("libero_object")
 
 def _policy(name: str, encoders: TinyEncoders) -> Any:
     settings = tiny_settings(name, encoders) | CHUNKING[name]
-    policy = POLICIES.get(name).untrained(image_size=encoders.image_size, **settings)
     # Drawn AdaLN: else Multitask DiT's blocks pass through, and its actions ignore the instruction and the frames.
-    return without_adaln_zero(policy) if name == "multi_task_dit" else policy
+    return without_adaln_zero(POLICIES.get(name).untrained(image_size=encoders.image_size, **settings))
 
 
 def _episodes(policy: Any, tasks: tuple[int, ...], episodes: int, size: int) -> list:

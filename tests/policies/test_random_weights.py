@@ -50,3 +50,12 @@ def test_drawn_adaln_weights_make_the_actions_depend_on_the_observation(name: st
         for p in (drawn, again)
     ]
     assert all(torch.equal(ours, theirs) for ours, theirs in zip(*projections, strict=True))  # the seed decides
+
+
+def test_a_policy_without_a_dit_is_left_as_it_is(tiny_encoders: TinyEncoders) -> None:
+    policy = POLICIES.get("smolvla").untrained(
+        image_size=tiny_encoders.image_size, **tiny_settings("smolvla", tiny_encoders)
+    )
+    before = {k: v.clone() for k, v in policy.policy.state_dict().items()}
+    assert without_adaln_zero(policy) is policy
+    assert all(torch.equal(v, before[k]) for k, v in policy.policy.state_dict().items())
