@@ -17,6 +17,12 @@ there, so a batch saves nothing, and a large one costs more per image (measured 
 ~160 ms an image at one episode's 4 images, ~290 ms at 16 episodes' 64 inside a plan; alone, 136-144 against
 160-167 ms, with ~3 million page faults a call of 64, whose buffers pass glibc's 32 MB limit for reuse; the cause
 is not settled). Each episode's call is then the very call it makes alone.
+
+A large Linear given a few rows (Multitask DiT's AdaLN projections: one row per episode, 4,368 x 3,072, at every
+block and denoising step) runs on the CPU from a transposed copy of its weight once a plan has 4 episodes or more
+(`transposed_products`): MKL multiplies a few rows by a weight stored (in, out) faster than by one stored (out, in),
+as `F.linear` asks (measured on 2 cores, each of the 6 weights read from memory in turn: 5.6 against 3.8 ms at 8
+rows, 4.4 against 4.0 at 4; at 1 or 2 rows its matrix-vector product is the faster, and is left alone).
 """
 
 from __future__ import annotations
@@ -26,7 +32,16 @@ from collections import deque
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-__all__ = ["episode_noise", "merged_batch", "merged_queues", "per_episode_calls", "split_queues"]
+__all__ = [
+    "episode_noise",
+    "merged_batch",
+    "merged_queues",
+    "per_episode_calls",
+    "split_queues",
+    "transposed_products",
+]
+
+MIN_TRANSPOSED_ROWS = 4  # from 4 rows on the product by the transposed copy is the faster (module docstring)
 
 
 @contextlib.contextmanager
@@ -105,6 +120,49 @@ def per_episode_calls(calls: Sequence[tuple[Any, str]], episodes: int) -> Iterat
                 delattr(owner, name)  # the class's method shows through again
             else:
                 setattr(owner, name, before)
+
+
+@contextlib.contextmanager
+def transposed_products(
+    linears: Sequence[Any], copies: dict[int, Any], min_rows: int = MIN_TRANSPOSED_ROWS
+) -> Iterator[None]:
+    """Inside: each `torch.nn.Linear` of `linears` given a 2-D CPU input of at least `min_rows` rows returns
+    `bias + rows @ weight.T` computed from a contiguous copy of `weight.T`; every other call is its own.
+
+    The copies are kept in `copies` (by module id; made on first use, made again if the weight changed since). The
+    sums are the same as `F.linear`'s, taken in another order: they differ in the last bits (up to 4e-6 measured
+    for the real-size AdaLN), as a batch's rows do from an episode's alone anyway.
+    """
+    import torch
+
+    def product(module: Any) -> Any:
+        forward = module.forward
+
+        def run(rows: Any) -> Any:
+            wide = isinstance(rows, torch.Tensor) and rows.dim() == 2 and rows.shape[0] >= min_rows
+            if not wide or rows.device.type != "cpu":
+                return forward(rows)
+            weight = module.weight
+            stamp = (weight.data_ptr(), weight._version)
+            kept = copies.get(id(module))
+            if kept is None or kept[0] != stamp:
+                kept = copies[id(module)] = (stamp, weight.detach().t().contiguous())
+            return rows @ kept[1] if module.bias is None else torch.addmm(module.bias, rows, kept[1])
+
+        return run
+
+    unique = list({id(module): module for module in linears}.values())
+    before = [(module, vars(module).get("forward")) for module in unique]  # an instance attribute, or None
+    for module in unique:
+        module.forward = product(module)
+    try:
+        yield
+    finally:
+        for module, forward in reversed(before):
+            if forward is None:
+                del module.forward  # the class's forward shows through again
+            else:
+                module.forward = forward
 
 
 def merged_queues(queues: Sequence[dict[str, deque[Any]]]) -> dict[str, deque[Any]]:

@@ -32,6 +32,7 @@ from tlcbench.policies.batching import (
     merged_queues,
     per_episode_calls,
     split_queues,
+    transposed_products,
 )
 from tlcbench.policies.lerobot_checkpoint import (
     CheckpointError,
@@ -185,6 +186,7 @@ class LeRobotPolicy:
         # Episodes plan together only through LeRobot's per-episode queues (ACT's ensembler keeps its own state).
         self.batches = hasattr(policy, "_queues") and not every_step
         self._episode: EpisodeState | None = None
+        self._transposed: dict[int, Any] = {}  # weight copies of `_few_row_linears`, made at the first batched plan
 
     def _check_variant(self, settings: dict[str, Any]) -> None:
         """Entries that stand for one setting of a policy type (TLC-DiT's ablations) check its config here."""
@@ -256,7 +258,8 @@ class LeRobotPolicy:
             self.policy._queues = merged_queues(primed)
             batch = merged_batch([inputs[i] for i in planning])
             towers = per_episode_calls(self._vision_towers(), len(planning))
-            with torch.inference_mode(), episode_noise([states[i].generator for i in planning]), towers:
+            products = transposed_products(self._few_row_linears(), self._transposed)
+            with torch.inference_mode(), episode_noise([states[i].generator for i in planning]), towers, products:
                 planned = self.postprocessor(self.policy.select_action(batch))
             split_queues(self.policy._queues, primed)
             for row, i in enumerate(planning):
@@ -309,8 +312,13 @@ class LeRobotPolicy:
         `batching.per_episode_calls`); each takes a batch of images, episode-major, as its first argument."""
         return []
 
+    def _few_row_linears(self) -> list[Any]:
+        """The large Linears a batched plan gives one row per episode (see `batching.transposed_products`)."""
+        return []
+
     def close(self) -> None:
         self.policy = None
+        self._transposed.clear()
         with contextlib.suppress(Exception):
             import torch
 
@@ -319,6 +327,12 @@ class LeRobotPolicy:
 
 
 # -- Registry entries --
+
+
+def _modulation_linears(policy: Any) -> list[Any]:
+    """The AdaLN projections of a Multitask DiT's (or TLC-DiT's) blocks: conditioning (one row per episode) to
+    6 x hidden modulations, at every block and denoising step."""
+    return [block.adaLN_modulation[-1] for block in policy.noise_predictor.transformer_blocks]
 
 
 def _clip_towers(policy: Any) -> list[tuple[Any, str]]:
@@ -348,6 +362,9 @@ class MultiTaskDiTAdapter(LeRobotPolicy):
     def _vision_towers(self) -> list[tuple[Any, str]]:
         return _clip_towers(self.policy)
 
+    def _few_row_linears(self) -> list[Any]:
+        return _modulation_linears(self.policy)
+
 
 class ACTAdapter(LeRobotPolicy):
     """ACT (action chunking transformer) from a LeRobot checkpoint."""
@@ -372,6 +389,9 @@ class TLCDiTAdapter(LeRobotPolicy):
 
     def _vision_towers(self) -> list[tuple[Any, str]]:
         return [*_clip_towers(self.policy), (self.policy.observation_encoder.local_encoder, "forward")]  # + DINOv2
+
+    def _few_row_linears(self) -> list[Any]:
+        return _modulation_linears(self.policy)
 
     def _check_variant(self, settings: dict[str, Any]) -> None:
         from tlcbench.policies.tlc_dit.configuration_tlc_dit import ABLATIONS, ablation_name

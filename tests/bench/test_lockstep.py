@@ -46,9 +46,10 @@ def _outcomes(records: list[dict]) -> dict[str, tuple]:
 
 @pytest.mark.parametrize("name", sorted(CHUNKING))
 def test_an_episodes_actions_do_not_depend_on_its_batch(name: str, tiny_encoders: TinyEncoders) -> None:
-    """Three episodes planned together get the actions each gets alone (same seeds, same observations)."""
+    """Four episodes planned together get the actions each gets alone (same seeds, same observations); four: the
+    batched Multitask DiT multiplies its AdaLN rows by transposed weights from 4 rows on."""
     policy = _policy(name, tiny_encoders)
-    specs = _episodes(policy, (0, 1, 2), 1, tiny_encoders.image_size)
+    specs = _episodes(policy, (0, 1, 2, 3), 1, tiny_encoders.image_size)
     tasks = [SUITE.tasks("libero_object")[s.task_id] for s in specs]
     env = SUITE.make_env("libero_object", 0, cameras=tuple(policy.cameras), image_size=tiny_encoders.image_size,
                          render_every_step=True)  # fmt: skip
@@ -65,10 +66,10 @@ def test_an_episodes_actions_do_not_depend_on_its_batch(name: str, tiny_encoders
         alone.append([policy.act_batch([state], [f], [task.instruction])[0] for f in frames * 3])
     states = [policy.begin_episode(spec.seeds()[2], task) for spec, task in zip(specs, tasks, strict=True)]
     for f in frames * 3:
-        together.append(policy.act_batch(states, [f] * 3, [t.instruction for t in tasks]))
+        together.append(policy.act_batch(states, [f] * 4, [t.instruction for t in tasks]))
     steps_apart = np.array(alone)  # (episode, step, 7)
     steps_together = np.array(together).transpose(1, 0, 2)
-    assert steps_apart.shape == (3, 12, 7)
+    assert steps_apart.shape == (4, 12, 7)
     # Floating point of a batched matmul may differ in the last bits; nothing more.
     np.testing.assert_allclose(steps_together, steps_apart, rtol=0, atol=1e-5)
     assert not np.allclose(steps_apart[0], steps_apart[1])  # the episodes' own noise differs

@@ -1,4 +1,5 @@
-"""Batched plans on the CPU run each vision tower once per episode: the same calls an episode makes alone."""
+"""Batched plans on the CPU run each vision tower once per episode (the same calls an episode makes alone), and from
+4 episodes on multiply the AdaLN rows by transposed copies of the weights."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import torch
 
 from tlcbench.bench.registry import POLICIES
 from tlcbench.policies.base import TaskInfo
-from tlcbench.policies.batching import per_episode_calls
+from tlcbench.policies.batching import per_episode_calls, transposed_products
 from tlcbench.policies.libero_contract import synthetic_observation
 from tlcbench.policies.tiny import INSTRUCTIONS, TinyEncoders, tiny_settings
 
@@ -70,3 +71,36 @@ def test_a_batched_plan_runs_the_vision_towers_once_per_episode_on_the_cpu(
             hook.remove()
     assert alone and len(seen) == 3 * len(alone)
     assert sorted(set(seen)) == sorted(set(alone))  # every call has one episode's rows, as alone
+
+
+def test_transposed_products_from_min_rows_on_and_the_forward_restored() -> None:
+    torch.manual_seed(0)
+    linear = torch.nn.Linear(300, 200)
+    few, many, tokens = torch.randn(3, 300), torch.randn(4, 300), torch.randn(2, 4, 300)
+    copies: dict[int, Any] = {}
+    with transposed_products([linear, linear], copies, min_rows=4):  # listed twice: wrapped once
+        assert torch.equal(linear(few), torch.nn.functional.linear(few, linear.weight, linear.bias))
+        assert torch.equal(linear(tokens), torch.nn.functional.linear(tokens, linear.weight, linear.bias))
+        assert not copies  # no copy until a call has the rows
+        product = linear(many)
+        assert len(copies) == 1
+        assert torch.equal(product, torch.addmm(linear.bias, many, linear.weight.t().contiguous()))
+        torch.testing.assert_close(product, torch.nn.functional.linear(many, linear.weight, linear.bias))
+        with torch.no_grad():
+            linear.weight.mul_(2.0)  # a copy of the weight before is not used again
+        torch.testing.assert_close(linear(many), torch.nn.functional.linear(many, linear.weight, linear.bias))
+    assert "forward" not in vars(linear)  # the class's forward again
+
+
+@pytest.mark.parametrize("name", ["multi_task_dit", "tlc_dit"])
+def test_a_plan_of_four_episodes_multiplies_the_adaln_rows_by_transposed_weights(
+    name: str, tiny_encoders: TinyEncoders
+) -> None:
+    policy = POLICIES.get(name).untrained(image_size=tiny_encoders.image_size, **tiny_settings(name, tiny_encoders))
+    blocks = policy.policy.noise_predictor.transformer_blocks
+    observation = synthetic_observation(np.random.default_rng(0), tiny_encoders.image_size)
+    for episodes, copies in ((2, 0), (4, len(blocks))):
+        states = [policy.begin_episode(np.random.SeedSequence(i), TASK) for i in range(episodes)]
+        policy.act_batch(states, [observation] * episodes, [TASK.instruction] * episodes)
+        assert len(policy._transposed) == copies
+    assert all("forward" not in vars(block.adaLN_modulation[-1]) for block in blocks)
