@@ -142,11 +142,10 @@ def transposed_products(
             wide = isinstance(rows, torch.Tensor) and rows.dim() == 2 and rows.shape[0] >= min_rows
             if not wide or rows.device.type != "cpu":
                 return forward(rows)
-            weight = module.weight
-            stamp = (weight.data_ptr(), weight._version)
+            stamp = _stamp(module.weight)
             kept = copies.get(id(module))
             if kept is None or kept[0] != stamp:
-                kept = copies[id(module)] = (stamp, weight.detach().t().contiguous())
+                kept = copies[id(module)] = (stamp, module.weight.detach().t().contiguous())
             return rows @ kept[1] if module.bias is None else torch.addmm(module.bias, rows, kept[1])
 
         return run
@@ -163,6 +162,15 @@ def transposed_products(
                 del module.forward  # the class's forward shows through again
             else:
                 module.forward = forward
+
+
+def _stamp(weight: Any) -> tuple[int, int | None]:
+    """Where a weight lives and its in-place version: a copy made under another stamp is out of date. A weight
+    made under `torch.inference_mode` keeps no version (it cannot change in place outside that mode)."""
+    try:
+        return weight.data_ptr(), weight._version
+    except RuntimeError:
+        return weight.data_ptr(), None
 
 
 def merged_queues(queues: Sequence[dict[str, deque[Any]]]) -> dict[str, deque[Any]]:

@@ -90,6 +90,12 @@ def test_transposed_products_from_min_rows_on_and_the_forward_restored() -> None
             linear.weight.mul_(2.0)  # a copy of the weight before is not used again
         torch.testing.assert_close(linear(many), torch.nn.functional.linear(many, linear.weight, linear.bias))
     assert "forward" not in vars(linear)  # the class's forward again
+    with torch.inference_mode():
+        made_inside = torch.nn.Linear(300, 200)  # its weight an inference tensor: no version to read
+    with torch.inference_mode(), transposed_products([made_inside], {}, min_rows=4):
+        torch.testing.assert_close(
+            made_inside(many), torch.nn.functional.linear(many, made_inside.weight, made_inside.bias)
+        )
 
 
 @pytest.mark.parametrize("name", ["multi_task_dit", "tlc_dit"])
