@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import contextlib
 from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 __all__ = [
@@ -108,18 +108,8 @@ def per_episode_calls(calls: Sequence[tuple[Any, str]], episodes: int) -> Iterat
 
         return run
 
-    unique = {(id(owner), name): (owner, name) for owner, name in calls}.values()  # wrapped twice, sliced twice
-    own = [(owner, name, vars(owner).get(name)) for owner, name in unique]  # an attribute of the instance, or None
-    for owner, name, _ in own:
-        setattr(owner, name, sliced(getattr(owner, name)))
-    try:
+    with _on_instances(calls, lambda _, call: sliced(call)):
         yield
-    finally:
-        for owner, name, before in reversed(own):
-            if before is None:
-                delattr(owner, name)  # the class's method shows through again
-            else:
-                setattr(owner, name, before)
 
 
 @contextlib.contextmanager
@@ -135,9 +125,7 @@ def transposed_products(
     """
     import torch
 
-    def product(module: Any) -> Any:
-        forward = module.forward
-
+    def product(module: Any, forward: Any) -> Any:
         def run(rows: Any) -> Any:
             wide = isinstance(rows, torch.Tensor) and rows.dim() == 2 and rows.shape[0] >= min_rows
             if not wide or rows.device.type != "cpu":
@@ -150,18 +138,26 @@ def transposed_products(
 
         return run
 
-    unique = list({id(module): module for module in linears}.values())
-    before = [(module, vars(module).get("forward")) for module in unique]  # an instance attribute, or None
-    for module in unique:
-        module.forward = product(module)
+    with _on_instances([(module, "forward") for module in linears], product):
+        yield
+
+
+@contextlib.contextmanager
+def _on_instances(calls: Sequence[tuple[Any, str]], wrap: Callable[[Any, Any], Any]) -> Iterator[None]:
+    """Inside: each `getattr(owner, name)` of `calls` is `wrap(owner, it)`, set on the instance (listed twice:
+    wrapped once); after, the instance's own attribute again, or the class's method."""
+    unique = {(id(owner), name): (owner, name) for owner, name in calls}.values()
+    own = [(owner, name, vars(owner).get(name)) for owner, name in unique]  # an attribute of the instance, or None
+    for owner, name, _ in own:
+        setattr(owner, name, wrap(owner, getattr(owner, name)))
     try:
         yield
     finally:
-        for module, forward in reversed(before):
-            if forward is None:
-                del module.forward  # the class's forward shows through again
+        for owner, name, before in reversed(own):
+            if before is None:
+                delattr(owner, name)  # the class's method shows through again
             else:
-                module.forward = forward
+                setattr(owner, name, before)
 
 
 def _stamp(weight: Any) -> tuple[int, int | None]:
