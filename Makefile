@@ -11,7 +11,7 @@ export MUJOCO_GL ?= egl
 # Some machines set PYTHONDONTWRITEBYTECODE: every process would then recompile torch and lerobot (10-20 s each).
 unexport PYTHONDONTWRITEBYTECODE
 
-.PHONY: setup demo test lint format clean-venv
+.PHONY: setup demo test docs lint format clean-venv
 
 setup: $(STAMP)
 
@@ -37,6 +37,10 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest -q
+
+# The manual (docs/, mkdocs.yml) as a static site in build/site; strict: a broken link or anchor fails it.
+docs: setup
+	$(VENV)/bin/mkdocs build --strict
 
 # ruff over everything; mypy --strict over the public contracts (the files listed in pyproject's [tool.mypy]).
 lint: setup

@@ -1,4 +1,7 @@
-"""The README's plugin example, executed as written: what a plugin author copies must work."""
+"""The manual's Python examples, executed as written: what a plugin author or a Gymnasium user copies must work.
+
+They live on their manual pages (docs/perturbations.md, docs/gymnasium.md); the README points there.
+"""
 
 from __future__ import annotations
 
@@ -9,19 +12,21 @@ import numpy as np
 
 from tlcbench.bench.suites.libero import LiberoTaskEnv
 
-README = (Path(__file__).parents[1] / "README.md").read_text()
+DOCS = Path(__file__).parents[1] / "docs"
 
 
-def _python_block_after(heading: str) -> str:
-    section = README[README.index(heading) :]
+def _python_block_after(page: str, heading: str) -> str:
+    text = (DOCS / page).read_text()
+    section = text[text.index(heading) :]
     found = re.search(r"```python\n(.*?)```", section, re.DOTALL)
-    assert found is not None, f"no python block after {heading!r}"
+    assert found is not None, f"no python block after {heading!r} in docs/{page}"
     return found.group(1)
 
 
 def test_the_plugin_example_runs_as_written() -> None:
     namespace: dict = {}
-    exec(compile(_python_block_after("### Write your own perturbation"), "README.md", "exec"), namespace)
+    source = _python_block_after("perturbations.md", "## Write your own perturbation")
+    exec(compile(source, "docs/perturbations.md", "exec"), namespace)
     cls = namespace["ColorInvert"]
     params = cls.draw(np.random.default_rng(0), level=3)
     assert params == cls.draw(np.random.default_rng(0), level=3)  # a function of the generator alone
@@ -35,7 +40,7 @@ def test_the_plugin_example_runs_as_written() -> None:
 
 def test_the_gymnasium_example_runs_as_written() -> None:
     namespace: dict = {}
-    exec(compile(_python_block_after("## Plain Gymnasium use"), "README.md", "exec"), namespace)
+    exec(compile(_python_block_after("gymnasium.md", "# Plain Gymnasium use"), "docs/gymnasium.md", "exec"), namespace)
     obs, env = namespace["obs"], namespace["env"]
     try:
         assert obs["pixels"]["image"].shape == (128, 128, 3) and not namespace["terminated"]
