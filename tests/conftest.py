@@ -15,3 +15,27 @@ from tlcbench.policies.tiny import TinyEncoders, build_tiny_encoders
 def tiny_encoders(tmp_path_factory: pytest.TempPathFactory) -> TinyEncoders:
     """Tiny random CLIP, DINOv2 and SmolVLM folders standing in for the hub encoders."""
     return build_tiny_encoders(tmp_path_factory.mktemp("encoders"))
+
+
+# `make test` runs two pytest workers that take one module at a time, in collection order (--dist loadfile
+# --no-loadscope-reorder): the longest modules go first, so that no long one starts when the other worker is
+# nearly done. Seconds per module measured 2026-12-18 on this project's 2-core machine, in one serial run.
+LONGEST_FIRST = (
+    "test_reproduce_smoke.py",  # 478
+    "test_reproduce_killed.py",  # 330
+    "test_conformance.py",  # 368 before its noise perturbations went to one suite
+    "test_lockstep.py",  # 276
+    "test_soft_reset.py",  # 173
+    "test_ray_executor.py",  # 169
+    "test_perf.py",  # 144
+    "test_faults.py",  # 88
+    "test_lerobot_parity.py",  # 81
+    "test_cli.py",  # 61
+    "test_durability.py",  # 47
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Longest modules first; every module's tests stay together and in their order (the sort is stable)."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))

@@ -5,9 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib.image
+import pytest
 from cli_helpers import run_tlcbench
 
 
+@pytest.mark.slow
 def test_gallery_has_a_row_per_perturbation_and_a_column_per_level(tmp_path: Path) -> None:
     out = tmp_path / "gallery.png"
     done = run_tlcbench(

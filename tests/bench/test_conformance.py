@@ -1,4 +1,4 @@
-"""`check_perturbation` on every built-in over every suite's first task, and `tlcbench check` on a broken plugin."""
+"""`check_perturbation` on every built-in over the suites' first tasks, and `tlcbench check` on a broken plugin."""
 
 from __future__ import annotations
 
@@ -11,13 +11,18 @@ from cli_helpers import TLCBENCH
 from test_plugins import _install
 
 from tlcbench.bench.perturbing import group_members
-from tlcbench.bench.registry import SUITES
+from tlcbench.bench.registry import PERTURBATIONS, SUITES
 from tlcbench.bench.tools.conformance import check_perturbation
+from tlcbench.perturbations.base import ObservationEdit
 
 pytestmark = pytest.mark.slow
 
 SUITE_NAMES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 BUILT_INS = [name for names in group_members().values() for name in names]
+# An observation edit transforms the rendered frames and reads nothing of the scene: one suite covers its code
+# path. Scene and instruction edits act on what differs between scenes (objects, fixtures, textures, lights, the
+# instruction's words), so they are checked on every suite.
+FRAME_ONLY = {name for name in BUILT_INS if issubclass(PERTURBATIONS.get(name), ObservationEdit)}
 
 
 @pytest.fixture(scope="module", params=SUITE_NAMES)
@@ -29,10 +34,11 @@ def suite_env(request: pytest.FixtureRequest) -> Iterator[tuple[str, object]]:
     env.close()
 
 
-def test_every_built_in_passes_on_every_suites_first_task(suite_env: tuple[str, object]) -> None:
+def test_every_built_in_passes_on_the_suites_first_tasks(suite_env: tuple[str, object]) -> None:
     suite, env = suite_env
+    assert FRAME_ONLY and set(BUILT_INS) > FRAME_ONLY  # the noise group, and not every group
     failures = []
-    for name in BUILT_INS:
+    for name in BUILT_INS if suite == SUITE_NAMES[0] else [n for n in BUILT_INS if n not in FRAME_ONLY]:
         for result in check_perturbation(name, suite, 0, env=env):
             if not result.passed:
                 failures.append(f"{name}: {result.check}: {result.detail}")

@@ -57,6 +57,7 @@ class _CountingEnv(LiberoTaskEnv):
         super().request_frame(render)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(CHUNKING))
 def test_lazy_and_eager_rendering_give_the_same_plans_actions_and_outcome(
     name: str, tiny_encoders: TinyEncoders

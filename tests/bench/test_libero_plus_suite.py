@@ -158,6 +158,7 @@ def test_selection_by_index_category_and_sample() -> None:
     assert everything.coverage() == "7,045 of 10,030 variants"
 
 
+@pytest.mark.slow
 def test_scripted_expert_outcome_unchanged_by_camera_noise_language(tmp_path: Path) -> None:
     """The expert acts on simulator state: camera, noise and language variants pair exactly with the base."""
     indices = [_first(c, base_task_id=1) for c in ("camera", "noise", "language")]

@@ -77,6 +77,7 @@ def _reset_with_in_basket(suite, objects: tuple[str, ...]) -> tuple[dict, dict]:
         env.close()
 
 
+@pytest.mark.slow
 def test_records_say_benchmark_category_prompt_and_pair_with_the_base_task(tmp_path: Path) -> None:
     common = ("--policy", "zero", "--tasks", "0", "--episodes", "2", "--max-steps", "3")
     runs = {}

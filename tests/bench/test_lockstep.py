@@ -75,6 +75,7 @@ def test_an_episodes_actions_do_not_depend_on_its_batch(name: str, tiny_encoders
     assert not np.allclose(steps_apart[0], steps_apart[1])  # the episodes' own noise differs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(CHUNKING))
 def test_lockstep_records_equal_one_at_a_time_and_every_episode_is_run(name: str, tiny_encoders: TinyEncoders) -> None:
     policy = _policy(name, tiny_encoders)
@@ -111,6 +112,7 @@ class _NaNForOne:
         return [a * np.nan if s is self.begun[1] else a for s, a in zip(states, actions, strict=True)]
 
 
+@pytest.mark.slow
 def test_a_non_finite_action_ends_only_its_own_episode(tiny_encoders: TinyEncoders) -> None:
     policy = _NaNForOne(_policy("multi_task_dit", tiny_encoders))
     specs = _episodes(policy.policy, (0,), 3, tiny_encoders.image_size)
@@ -136,6 +138,7 @@ class _FrameFault:
         return self.policy.needs_frame(step)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("step", [0, 3])
 def test_a_raising_needs_frame_is_a_policy_error_in_lockstep_as_at_k1(step: int, tiny_encoders: TinyEncoders) -> None:
     """Asking the policy whether it reads the next frame is a policy call: its exception is a policy error (never
@@ -157,6 +160,7 @@ def test_a_raising_needs_frame_is_a_policy_error_in_lockstep_as_at_k1(step: int,
         assert error.startswith("policy: ") and f"needs_frame fault at step {step}" in error
 
 
+@pytest.mark.slow
 def test_envs_per_worker_through_the_cli_with_a_pool_and_refused_where_a_policy_cannot_batch(
     tmp_path: Path, tiny_encoders: TinyEncoders
 ) -> None:

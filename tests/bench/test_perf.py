@@ -27,6 +27,7 @@ def test_perf_times_every_observation_perturbation(tmp_path: Path) -> None:
     assert "slowest:" in done.stdout
 
 
+@pytest.mark.slow
 def test_perf_compares_the_harness_and_lazy_rendering_on_real_episodes(tmp_path: Path) -> None:
     done = _run("--only", "harness,lazy", "--max-steps", "8", "--repeats", "1", "--size", "64", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
@@ -40,6 +41,7 @@ def test_perf_compares_the_harness_and_lazy_rendering_on_real_episodes(tmp_path:
     assert not list(tmp_path.iterdir())  # the offline policies live in a temporary folder, gone afterwards
 
 
+@pytest.mark.slow
 def test_perf_measures_batched_inference_for_every_k_and_counts_differing_outcomes(tmp_path: Path) -> None:
     done = _run("--only", "batch", "--max-steps", "8", "--repeats", "1", "--size", "64", "--envs", "4,2",
                 cwd=tmp_path)  # fmt: skip
@@ -57,6 +59,7 @@ def test_perf_measures_batched_inference_for_every_k_and_counts_differing_outcom
     assert "batched inference, Multitask DiT, tiny" in out.split("summary")[1]
 
 
+@pytest.mark.slow
 def test_perf_times_batched_plans_alone_without_a_simulator(tmp_path: Path) -> None:
     done = _run("--only", "plan", "--repeats", "1", "--size", "64", "--envs", "3", cwd=tmp_path)
     assert done.returncode == 0, done.stderr

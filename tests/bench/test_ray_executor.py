@@ -34,9 +34,9 @@ PLUGINS = Path(__file__).parents[1] / "plugins"
 RAY_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def ray_cluster() -> Iterator[dict[str, Any]]:
-    """One local Ray for the session (each start costs ~5 s); its workers see the fault plugin."""
+    """One local Ray for this module's tests (each start costs ~5 s); its workers see the fault plugin."""
     # Short and outside pytest's folders: Ray's socket paths must stay under 107 characters.
     temp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))
     site = temp / "site"

@@ -1,19 +1,17 @@
-"""`tlcbench reproduce`: recipes checked before anything starts, and the smoke recipe end to end, killed and resumed."""
+"""`tlcbench reproduce`: recipes checked before anything starts, and the stage runner on its own (the real runs
+are in test_reproduce_smoke.py and test_reproduce_killed.py)."""
 
 from __future__ import annotations
 
 import dataclasses
 import fcntl
 import json
-import os
 import re
-import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from reproduce_helpers import SMOKE, variant
 from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
@@ -28,24 +26,10 @@ from tlcbench.bench.tools.reproduce import (
     training_step,
 )
 
-TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
-SMOKE = (RECIPE_DIR / "smoke.toml").read_text()
-
 
 def reproduce(*args: str | Path) -> tuple[int, str, str]:
     result = CliRunner().invoke(app, ["reproduce", *map(str, args)])
     return result.exit_code, result.stdout, result.stderr
-
-
-def variant(tmp_path: Path, replace: dict[str, str]) -> Path:
-    """The smoke recipe with some lines replaced, as a file."""
-    text = SMOKE
-    for old, new in replace.items():
-        assert old in text, old
-        text = text.replace(old, new)
-    path = tmp_path / "recipe.toml"
-    path.write_text(text)
-    return path
 
 
 # -- Checked before anything starts --
@@ -151,124 +135,6 @@ def test_a_dataset_folder_that_does_not_exist_and_an_unknown_recipe(tmp_path: Pa
     code, _, stderr = reproduce("smokey", "--out", tmp_path / "out")
     assert code == 2 and "no recipe 'smokey': give a TOML file or one of paper, smoke, quick" in stderr
     assert not (tmp_path / "out").exists()
-
-
-# -- Running: the real stages --
-
-
-def tables_of(out: Path) -> dict[str, bytes]:
-    return {path.name: path.read_bytes() for path in sorted((out / "tables").iterdir())}
-
-
-def children_of(pid: int) -> list[int]:
-    text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
-    return [int(child) for child in text.split()]
-
-
-def wait_for(condition: object, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():  # type: ignore[operator]
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.1)
-
-
-def start(recipe: Path | str, out: Path) -> subprocess.Popen[bytes]:
-    env = {**os.environ, "MUJOCO_GL": "egl"}
-    return subprocess.Popen([TLCBENCH, "reproduce", str(recipe), "--out", str(out)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
-
-
-def kill_when(process: subprocess.Popen[bytes], ready: object, what: str) -> None:
-    """SIGKILL the reproduction once `ready()` holds; its running stage's process must die with it."""
-    wait_for(lambda: ready() or process.poll() is not None, 600, what)  # type: ignore[operator]
-    assert process.poll() is None, f"the reproduction ended before {what}"
-    children = children_of(process.pid)
-    process.send_signal(signal.SIGKILL)
-    process.wait()
-    wait_for(lambda: not any(Path(f"/proc/{c}").exists() for c in children), 30, "the stage process to die")
-
-
-@pytest.mark.slow
-def test_smoke_runs_end_to_end_and_a_second_run_only_prints_the_tables(tmp_path: Path) -> None:
-    out = tmp_path / "smoke"
-    done = subprocess.run([TLCBENCH, "reproduce", "smoke", "--out", str(out)], capture_output=True, text=True,
-                          env={**os.environ, "MUJOCO_GL": "egl"}, timeout=1800)  # fmt: skip
-    assert done.returncode == 0, done.stderr[-3000:]
-    stages = plan_stages(load_recipe("smoke"), out)
-    assert len(stages) == 2 + 6 + 12 and all((s.folder / MARKER).is_file() for s in stages)
-    for stage in stages:
-        if stage.kind == "train":
-            config = json.loads((checkpoint_of(stage.folder) / "config.json").read_text())
-            assert config["type"] == ("tlc_dit" if stage.policy == "tlc_dit" else "multi_task_dit")
-            assert (checkpoint_of(stage.folder).parent.resolve().name, config["hidden_dim"]) == ("000020", 32)
-        if stage.kind == "eval":
-            records = [json.loads(line) for line in (stage.folder / "episodes.jsonl").read_text().splitlines()]
-            assert {r["status"] for r in records} == {"ok"}
-            trained = checkpoint_of(out.resolve() / "train" / str(stage.policy) / f"seed{stage.seed}")
-            assert {r["policy"]["checkpoint"] for r in records} == {str(trained)}
-            assert len(records) == (2 if stage.table == "table2" else 7)
-    files = tables_of(out)
-    assert set(files) == {f"{name}.{fmt}" for name in ("table2", "table3", "severity") for fmt in ("md", "csv")} | {
-        "severity.png",
-        "severity.svg",
-    }
-    tables = {name: files[name].decode() for name in files if name.endswith(".md")}
-    # Success against severity, per group: the unperturbed episodes (Table 2's) and the one level that ran.
-    assert tables["severity.md"].startswith("| Model (seed) | Group | none (n) | Level 3 (n) |\n")
-    assert tables["severity.md"].count("| Multitask DiT (") == 7 and tables["severity.md"] in done.stdout
-    for label in ("| Multitask DiT | ", "| TLC-DiT | ", "(1, 2, 3)"):
-        assert label in tables["table2.md"] and label in tables["table3.md"]
-    header = tables["table3.md"].splitlines()[0]
-    for group in ("Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout", "Total (paper)"):
-        assert f"| {group} |" in header
-    assert "| 57.24 |" in tables["table3.md"]  # the paper's TLC-DiT Total beside ours
-    assert tables["table2.md"] in done.stdout
-
-    again = subprocess.run([TLCBENCH, "reproduce", "smoke", "--out", str(out)], capture_output=True, text=True,
-                           env={**os.environ, "MUJOCO_GL": "egl"}, timeout=600)  # fmt: skip
-    assert again.returncode == 0
-    assert again.stderr.count(": complete") == len(stages) and "running" not in again.stderr
-    assert tables_of(out) == files  # the figures too, byte for byte
-
-
-def episode_outcomes(run: Path) -> list[tuple[str, str, bool, int]]:
-    """(variant, drawn parameters, success, steps) per episode; keys name the checkpoint folder, these do not."""
-    records = [json.loads(line) for line in (run / "episodes.jsonl").read_text().splitlines()]
-    return sorted((r["variant"], json.dumps(r["perturbation"]["params"], sort_keys=True), r["success"], r["steps"])
-                  for r in records)  # fmt: skip
-
-
-@pytest.mark.slow
-def test_killed_in_training_and_in_evaluation_it_ends_with_the_tables_of_an_uninterrupted_run(tmp_path: Path) -> None:
-    # The smoke recipe, smaller: one policy, one seed, two perturbations, a longer training to be killed in.
-    perturb = "camera_pose,robot_init,paraphrase,lighting,table_texture,gaussian_noise,object_shift"
-    recipe = variant(tmp_path, {'policies = ["multi_task_dit", "tlc_dit"]': 'policies = ["tlc_dit"]',
-                                "seeds = [1, 2, 3]": "seeds = [1]", "steps = 20": "steps = 60",
-                                perturb: "camera_pose,gaussian_noise"})  # fmt: skip
-    whole, killed = tmp_path / "whole", tmp_path / "killed"
-    assert start(recipe, whole).wait(timeout=1800) == 0
-    stages = {s.name: s for s in plan_stages(load_recipe(str(recipe)), killed)}
-    training = stages["train tlc_dit seed 1"]
-    evaluation = stages["eval table3 tlc_dit seed 1 libero_object"]
-
-    process = start(recipe, killed)
-    kill_when(process, lambda: training.log.exists() and b"step:10 " in training.log.read_bytes(), "training")
-    assert not (training.folder / MARKER).exists()  # killed in the middle: not complete
-    process = start(recipe, killed)
-    records = evaluation.folder / "episodes.jsonl"
-    kill_when(process, lambda: records.exists() and records.read_text().count("\n") >= 1, "evaluation")
-    assert not (evaluation.folder / MARKER).exists() and records.read_text().count("\n") < 2
-    finished = start(recipe, killed)
-    output = finished.communicate(timeout=1800)[0].decode()
-    assert finished.returncode == 0, output[-3000:]
-    assert f"[1/{len(stages)}] encoders (tiny, random): complete" in output
-
-    assert tables_of(killed) == tables_of(whole)
-    weights = [checkpoint_of(root / "train" / "tlc_dit" / "seed1") / "model.safetensors" for root in (whole, killed)]
-    assert weights[0].read_bytes() == weights[1].read_bytes()  # the killed training started over: bit-identical
-    table3 = [root / "eval" / "table3" / "tlc_dit" / "seed1" / "libero_object" for root in (whole, killed)]
-    assert episode_outcomes(table3[0]) == episode_outcomes(table3[1]) and len(episode_outcomes(table3[0])) == 2
 
 
 # -- The stage runner on its own --

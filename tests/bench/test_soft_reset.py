@@ -54,6 +54,7 @@ def _assert_frames_equal(a: dict | None, b: dict | None) -> None:
         np.testing.assert_array_equal(a[key], b[key])
 
 
+@pytest.mark.slow
 def test_reused_scene_gives_the_episodes_of_a_hard_reset(envs: tuple[LiberoTaskEnv, LiberoTaskEnv]) -> None:
     reused, rebuilt = envs
     for i, (seed, init_state, names) in enumerate(EPISODES):
@@ -124,6 +125,7 @@ def _rss_mb() -> float:
         return int(f.read().split()[1]) * 4096 / 2**20
 
 
+@pytest.mark.slow
 def test_a_worker_stays_flat_in_memory_over_hundreds_of_episodes() -> None:
     # A hard reset leaks ~30 MB of GL memory: 200 of them would grow the process by gigabytes.
     spec = RunSpec(

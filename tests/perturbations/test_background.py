@@ -74,6 +74,7 @@ def _assert_repaints_only(run: dict, plain: dict, textures: set[str], min_diff: 
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_table_repaints_the_table_top_only_more_at_level_5(spatial_runs) -> None:
     plain = spatial_runs["plain"]
     _assert_repaints_only(spatial_runs[1], plain, {"tex-table"}, min_diff=0.5)

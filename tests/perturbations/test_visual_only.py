@@ -37,6 +37,7 @@ def expert_run():
     env.close()
 
 
+@pytest.mark.slow
 def test_same_outcome_with_and_without_visual_perturbations(expert_run) -> None:
     plain, plain_state = expert_run(None)
     assert plain["status"] == "ok" and plain["success"]
