@@ -100,6 +100,21 @@ def test_the_cli_reference_page_says_what_help_says() -> None:
         )
 
 
+def test_no_help_text_loses_words_to_rich_markup() -> None:
+    # `--help` is rendered by rich, which takes "[default: 5]" for a markup tag and prints nothing of it.
+    def helps(command: Any, path: str) -> list[tuple[str, str]]:
+        found = [(path, command.help or "")] + [
+            (f"{path} {p.name}", getattr(p, "help", None) or "") for p in command.params
+        ]
+        for name, sub in getattr(command, "commands", {}).items():
+            found += helps(sub, f"{path} {name}")
+        return found
+
+    eaten = [f"{where}: {text!r}" for where, text in helps(typer.main.get_command(app), "tlcbench")
+             if re.search(r"(?<!\\)\[[a-z/]", text)]  # fmt: skip
+    assert not eaten, "rich would drop these bracketed words from --help:\n" + "\n".join(eaten)
+
+
 # -- Commands shown in the README and the manual --
 
 

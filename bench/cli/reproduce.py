@@ -24,7 +24,7 @@ STAGE_FAILED = 1
 
 
 def reproduce(
-    recipe: Annotated[str, typer.Argument(help="A recipe: paper, smoke or a TOML file.", show_default=False)],
+    recipe: Annotated[str, typer.Argument(help="A recipe: paper, smoke, quick or a TOML file.", show_default=False)],
     out: Annotated[Path | None, typer.Option(help="Output folder (default: runs/reproduce/<recipe>).")] = None,
     dry_run: Annotated[bool, typer.Option(help="Print the stages and their commands; start nothing.")] = False,
 ) -> None:

@@ -177,7 +177,7 @@ def run(
     checkpoint: CheckpointOption = None,
     tasks: TasksOption = None,
     episodes: Annotated[
-        int | None, typer.Option(help="Episodes per task and perturbation (init states 0..N-1), 1..50 [default: 5].")
+        int | None, typer.Option(help="Episodes per task and perturbation (init states 0..N-1), 1..50 (default: 5).")
     ] = None,
     seed: SeedOption = 0,
     max_steps: MaxStepsOption = None,
@@ -269,7 +269,7 @@ def run(
         str | None,
         typer.Option(
             help="libero_plus_* suites: official (as LIBERO-plus's eval: only the controller keeps the pose) or "
-            "held (the pose really holds) [default: official].",
+            "held (the pose really holds); default: official.",
             rich_help_panel="Benchmark suites (LIBERO-plus, LIBERO-PRO)",
         ),
     ] = None,
@@ -278,7 +278,7 @@ def run(
         typer.Option(
             help="libero_plus_* suites: clean (the base instruction; language variants their rewrite) or leaky "
             "(LIBERO-plus's file-name instruction); LIBERO-PRO suites: clean (the BDDL's for _lan and _task) or "
-            "filename (LIBERO's file-name instruction, as LIBERO-PRO's published runs) [default: clean].",
+            "filename (LIBERO's file-name instruction, as LIBERO-PRO's published runs); default: clean.",
             rich_help_panel="Benchmark suites (LIBERO-plus, LIBERO-PRO)",
         ),
     ] = None,
