@@ -40,9 +40,11 @@ demo: setup
 # Two pytest workers, one test module each at a time (module fixtures build their scenes once), longest modules
 # first (tests/conftest.py). test-fast leaves out the tests marked slow: the loop between commits.
 PYTEST_PARALLEL := -n 2 --dist loadfile --no-loadscope-reorder
+# The slowest tests, printed at the end of every run: where to look first when the suite grows.
+PYTEST_DURATIONS := --durations=25
 
 test: setup
-	$(PY) -m pytest -q $(PYTEST_PARALLEL)
+	$(PY) -m pytest -q $(PYTEST_PARALLEL) $(PYTEST_DURATIONS)
 
 test-fast: setup
 	$(PY) -m pytest -q $(PYTEST_PARALLEL) -m "not slow"

@@ -192,35 +192,6 @@ def test_table_of_a_run_and_its_errors(zero_run, tmp_path: Path) -> None:
     assert missing.returncode == 2 and "no run folder" in error_line(missing)
 
 
-def test_a_run_killed_with_sigkill_resumes_to_the_records_of_an_uninterrupted_run(tmp_path: Path) -> None:
-    killed, clean = tmp_path / "killed", tmp_path / "clean"
-    process = subprocess.Popen(
-        [TLCBENCH, *RANDOM_RUN, "--out", str(killed)],
-        cwd=tmp_path,
-        env=ENV,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    episodes = killed / "episodes.jsonl"
-    deadline = time.monotonic() + 120
-    while not (episodes.exists() and episodes.read_bytes().count(b"\n") >= 1):
-        assert process.poll() is None and time.monotonic() < deadline, "the run ended before writing a record"
-        time.sleep(0.02)
-    process.send_signal(signal.SIGKILL)
-    process.wait()
-    assert 1 <= len(records(killed)) < 4, "the kill came too late to interrupt the run"
-
-    resumed = tlcbench(*RANDOM_RUN, "--out", str(killed), cwd=tmp_path)
-    assert resumed.returncode == 0, resumed.stderr
-    uninterrupted = tlcbench(*RANDOM_RUN, "--out", str(clean), cwd=tmp_path)
-    assert uninterrupted.returncode == 0, uninterrupted.stderr
-
-    keys = [r["key"] for r in records(killed)]
-    assert len(keys) == len(set(keys)) == 4  # no episode twice, none missing
-    assert outcomes(killed) == outcomes(clean)  # same keys, success, steps, everything but timing
-    assert len({r["run_id"] for r in records(killed)}) == 2  # the two invocations that wrote them
-
-
 def test_sigterm_stops_cleanly_and_names_the_command_that_resumes(tmp_path: Path) -> None:
     out = tmp_path / "run"
     args = [*RANDOM_RUN, "--out", str(out)]

@@ -41,8 +41,9 @@ def run_until_killed(out: Path, records: int, *extra: str) -> None:
 
 
 def test_killed_twice_and_resumed_gives_the_records_of_an_uninterrupted_run(tmp_path: Path) -> None:
+    # Killed once running its episodes in its own process (one worker), once with a pool of two.
     killed, clean = tmp_path / "killed", tmp_path / "clean"
-    run_until_killed(killed, 1, "--workers", "2")
+    run_until_killed(killed, 1)
     run_until_killed(killed, 3, "--workers", "2")
     assert len(stored(killed)) < 5, "the second kill came too late to interrupt the run"
     resumed = subprocess.run([TLCBENCH, *RUN, "--out", str(killed)], env=ENV, capture_output=True, text=True)
@@ -52,6 +53,8 @@ def test_killed_twice_and_resumed_gives_the_records_of_an_uninterrupted_run(tmp_
 
     keys = [r["key"] for r in stored(killed)]
     assert len(keys) == len(set(keys)) == 5  # none twice, none missing
+    # Each record names the invocation that wrote it: the first and the resume wrote some, the second maybe.
+    assert 2 <= len({r["run_id"] for r in stored(killed)}) <= 3
 
     def outcomes(out: Path) -> dict[str, dict]:
         return {r["key"]: {k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in stored(out)}
