@@ -21,10 +21,10 @@ def tiny_encoders(tmp_path_factory: pytest.TempPathFactory) -> TinyEncoders:
 # --no-loadscope-reorder): the longest modules go first, so that no long one starts when the other worker is
 # nearly done. Seconds per module measured 2026-12-18 on this project's 2-core machine, in one serial run.
 LONGEST_FIRST = (
-    "test_reproduce_smoke.py",  # 478
     "test_reproduce_killed.py",  # 330
-    "test_conformance.py",  # 368 before its noise perturbations went to one suite
+    "test_reproduce_smoke.py",  # 308
     "test_lockstep.py",  # 276
+    "test_conformance.py",  # ~250 (368 before its noise perturbations went to one suite)
     "test_soft_reset.py",  # 173
     "test_ray_executor.py",  # 169
     "test_perf.py",  # 144
