@@ -1,5 +1,5 @@
-"""`tlcbench reproduce`: recipes checked before anything starts, and the stage runner on its own (the real runs
-are in test_reproduce_smoke.py and test_reproduce_killed.py)."""
+"""`tlcbench reproduce`: recipes checked before anything starts, and the stage runner on its own (the real runs,
+uninterrupted and killed, are in test_reproduce_smoke.py)."""
 
 from __future__ import annotations
 
