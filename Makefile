@@ -13,7 +13,15 @@ unexport PYTHONDONTWRITEBYTECODE
 
 .PHONY: setup demo test test-fast docs lint format clean-venv
 
-setup: $(STAMP)
+OPENPI_ENV := .venv-openpi
+OPENPI_STAMP := $(OPENPI_ENV)/.tlcbench-openpi-pins
+
+setup: $(STAMP) $(OPENPI_STAMP)
+
+# openpi's own websocket client and server (PyPI; they pin numpy<2) in an environment of their own, for the
+# interoperability tests of --policy openpi (tests/bench/test_remote_openpi.py); reused offline once built.
+$(OPENPI_STAMP): scripts/openpi_env.sh | $(STAMP)
+	scripts/openpi_env.sh $(OPENPI_ENV) && touch $@
 
 $(STAMP): pyproject.toml Makefile scripts/find_python.sh
 	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \

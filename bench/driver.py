@@ -31,7 +31,7 @@ from tlcbench.bench.episodes import EpisodeSpec, RunSpec
 from tlcbench.bench.executors import Executor
 from tlcbench.bench.store import ResultStore
 from tlcbench.bench.videos import MEDIA_KEY
-from tlcbench.policies.base import PolicyIdentity
+from tlcbench.policies.base import PolicyIdentity, ServerInfo
 from tlcbench.reports.record_format import STATUS_ERROR
 
 __all__ = [
@@ -79,15 +79,29 @@ def _version(package: str) -> str | None:
         return None
 
 
-def run_identity(spec: RunSpec, policy: PolicyIdentity) -> dict[str, Any]:
-    """The manifest's `spec`: what a resumed run must match exactly."""
-    return {**spec.to_dict(), "policy_identity": asdict(policy)}
+def run_identity(spec: RunSpec, policy: PolicyIdentity, server: ServerInfo | None = None) -> dict[str, Any]:
+    """The manifest's `spec`: what a resumed run must match exactly.
+
+    A policy behind a server adds what identifies the served model (its profile and metadata digest; not the URL),
+    so a resume against another model behind the same URL is refused with a line that names the digests.
+    """
+    identity = {**spec.to_dict(), "policy_identity": asdict(policy)}
+    if server is not None:  # top-level fields, so that a refused resume names the one that changed
+        identity |= {"server_profile": server.profile, "server_metadata_digest": server.metadata_digest}
+    return identity
 
 
-def build_manifest(spec: RunSpec, policy: PolicyIdentity, run_id: str, argv: Sequence[str] = ()) -> dict[str, Any]:
-    """The manifest written before the first episode: identity, versions, git revision, machine, start time."""
+def build_manifest(
+    spec: RunSpec,
+    policy: PolicyIdentity,
+    run_id: str,
+    argv: Sequence[str] = (),
+    server: ServerInfo | None = None,
+) -> dict[str, Any]:
+    """The manifest written before the first episode: identity, versions, git revision, machine, start time, and
+    for a policy behind a server that server (`ServerInfo.describe`: its URL and full metadata too)."""
     return {
-        "spec": run_identity(spec, policy),
+        "spec": run_identity(spec, policy, server),
         "run_id": run_id,
         "started_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "command": list(argv),
@@ -95,7 +109,7 @@ def build_manifest(spec: RunSpec, policy: PolicyIdentity, run_id: str, argv: Seq
         "python": platform.python_version(),
         "git": git_revision(),
         "host": {"node": platform.node(), "cpus": os.cpu_count(), "platform": platform.platform()},
-    }
+    } | ({"server": server.describe()} if server is not None else {})
 
 
 # -- Stopping cleanly --

@@ -159,6 +159,9 @@ class RunSpec:
     robot_init: str | None = None  # official | held
     prompt: str | None = None  # LIBERO-plus: clean | leaky; LIBERO-PRO: clean | filename
     assets: str | None = None  # a user's unzipped LIBERO-plus assets folder (--liberoplus-assets)
+    # What the policy is built with besides the checkpoint (a policy behind a server: url, profile). Not in the
+    # identity: the policy's own identity covers what of it changes an outcome (the profile), a URL is a location.
+    policy_options: tuple[tuple[str, Any], ...] = field(default=(), compare=False)
 
     def __post_init__(self) -> None:
         if not 1 <= self.episodes <= MAX_EPISODES:

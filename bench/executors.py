@@ -34,7 +34,7 @@ from tlcbench.bench.faults import POLICY_ERROR_PREFIX, TIMEOUT_PREFIX
 from tlcbench.bench.lockstep import run_lockstep
 from tlcbench.bench.registry import POLICIES, SUITES
 from tlcbench.bench.rollout import EpisodeInterrupted, error_record, run_episode
-from tlcbench.policies.base import Policy
+from tlcbench.policies.base import Policy, PolicyUnavailableError
 from tlcbench.reports.record_format import STATUS_ERROR
 
 __all__ = [
@@ -57,7 +57,11 @@ def build_policy(name: str, checkpoint: str | None = None, **options: Any) -> Po
 
 
 class _PolicyGuard:
-    """The policy as the rollout sees it, noting whether the policy itself raised (a policy error, not retried)."""
+    """The policy as the rollout sees it, noting whether the policy itself raised (a policy error, not retried).
+
+    A `PolicyUnavailableError` (its server is down, its link broke) is not the policy's fault: it stays an
+    infrastructure error, which `faults.RetryingExecutor` runs again.
+    """
 
     def __init__(self, policy: Policy) -> None:
         self._policy = policy
@@ -69,6 +73,8 @@ class _PolicyGuard:
     def _call(self, method: Callable[..., Any], *args: Any) -> Any:
         try:
             return method(*args)
+        except PolicyUnavailableError:
+            raise  # its server or link failed: an infrastructure error (retried), not the policy's own fault
         except Exception:
             self.raised = True
             raise

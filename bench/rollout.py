@@ -13,10 +13,15 @@ and never as a policy failure::
 Cameras render only the frames the policy will read (`policy.needs_frame`); `eager=True` renders every step, which
 gives the same inputs, actions and outcome (tests/bench/test_lazy_rendering.py) at several times the cost.
 `film=True` renders every step too and hands the episode's video back under `videos.MEDIA_KEY` (bench/videos.py).
+
+A policy behind a server (`policies.base.ServedPolicy`) adds `server` to the record: `wire`, `url`, `profile`,
+`metadata_digest`, `metadata` (when its JSON is at most `SERVER_METADATA_MAX_CHARS`; the manifest always has it),
+`wait_s` (time the episode spent waiting on the server) and `requests`.
 """
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from collections.abc import Callable
@@ -26,10 +31,13 @@ import numpy as np
 
 from tlcbench.bench.episodes import EpisodeSpec
 from tlcbench.bench.videos import MEDIA_KEY, EpisodeFilm
-from tlcbench.policies.base import Policy, TaskInfo
+from tlcbench.policies.base import Policy, ServerInfo, TaskInfo
 from tlcbench.reports.record_format import STATUS_ERROR, STATUS_OK
 
 __all__ = ["EpisodeEnv", "EpisodeInterrupted", "EpisodeRun", "error_record", "run_episode"]
+
+# Server metadata larger than this (as JSON) stays in the manifest only, not in every record.
+SERVER_METADATA_MAX_CHARS = 4096
 
 
 class EpisodeEnv(Protocol):
@@ -124,6 +132,23 @@ def _attach_film(record: dict[str, Any], frames: EpisodeFilm) -> None:
         return
     if media:
         record[MEDIA_KEY] = media
+
+
+def _note_server(record: dict[str, Any], policy: Any) -> None:
+    """Which server the episode's policy talked to, and how long the episode waited on it."""
+    server = getattr(policy, "server", None)
+    if not isinstance(server, ServerInfo):  # not a ServedPolicy (or one of a plugin's own `server` attributes)
+        return
+    wait_s, requests = policy.server_time()
+    noted = {
+        "wire": server.wire,
+        "url": server.url,
+        "profile": server.profile,
+        "metadata_digest": server.metadata_digest,
+    }
+    if len(json.dumps(server.metadata, default=str)) <= SERVER_METADATA_MAX_CHARS:
+        noted["metadata"] = server.metadata
+    record["server"] = noted | {"wait_s": round(wait_s, 4), "requests": requests}
 
 
 class EpisodeRun:
@@ -235,4 +260,6 @@ def run_episode(
             run.advance(action, policy.needs_frame(run.steps + 1))
     except Exception as exc:  # any harness failure is recorded, never counted as a policy failure
         run.fail(exc)
-    return run.finish()
+    record = run.finish()
+    _note_server(record, policy)
+    return record

@@ -6,13 +6,23 @@ other way round.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Policy", "PolicyFactory", "PolicyIdentity", "TaskInfo", "UnsupportedTaskError"]
+__all__ = [
+    "Policy",
+    "PolicyFactory",
+    "PolicyIdentity",
+    "PolicyUnavailableError",
+    "ServedPolicy",
+    "ServerInfo",
+    "TaskInfo",
+    "UnsupportedTaskError",
+]
 
 
 @dataclass(frozen=True)
@@ -35,6 +45,41 @@ class PolicyIdentity:
     name: str
     checkpoint: str | None = None
     config_digest: str = ""
+
+
+@dataclass(frozen=True)
+class ServerInfo:
+    """What a policy behind a server says about it: stored in the run's manifest and in every episode record.
+
+    Never a credential. The URL is where the server was reached, a location: it is not in the episode keys (the
+    same model may move to another host); the metadata digest is, through the policy identity.
+    """
+
+    wire: str  # e.g. "openpi"
+    url: str
+    profile: str  # the observation profile and its overrides, e.g. "openpi_libero" or "openpi_libero,replan_steps=10"
+    settings: Mapping[str, Any] = field(default_factory=dict)  # the profile's resolved fields
+    metadata: Any = None  # what the server sent on connect, as JSON
+    metadata_digest: str = ""  # 16 hex digits of the metadata's canonical JSON
+
+    def describe(self) -> dict[str, Any]:
+        """The JSON-able description the manifest stores."""
+        return {
+            "wire": self.wire,
+            "url": self.url,
+            "profile": self.profile,
+            "settings": dict(self.settings),
+            "metadata": self.metadata,
+            "metadata_digest": self.metadata_digest,
+        }
+
+
+class PolicyUnavailableError(RuntimeError):
+    """The policy could not be reached (its server is down, its connection broke, no reply came in time).
+
+    An infrastructure error, like a dead worker: the harness runs the episode again (`--retries`). Any other
+    exception of a policy is its own fault, which the episode's seeds would reproduce: never run again.
+    """
 
 
 class UnsupportedTaskError(ValueError):
@@ -67,6 +112,17 @@ class Policy(Protocol):
 
     def close(self) -> None:
         """Release resources."""
+
+
+@runtime_checkable
+class ServedPolicy(Policy, Protocol):
+    """A policy behind a server: the harness stores `server` in the manifest and, with `server_time`, in every
+    episode record (how long the episode waited on the server, in how many requests)."""
+
+    server: ServerInfo
+
+    def server_time(self) -> tuple[float, int]:
+        """(seconds spent waiting on the server, requests sent) since the last reset."""
 
 
 class PolicyFactory(Protocol):

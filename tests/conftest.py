@@ -21,8 +21,7 @@ def tiny_encoders(tmp_path_factory: pytest.TempPathFactory) -> TinyEncoders:
 # --no-loadscope-reorder): the longest modules go first, so that no long one starts when the other worker is
 # nearly done. Seconds per module measured 2026-12-18 on this project's 2-core machine, in one serial run.
 LONGEST_FIRST = (
-    "test_reproduce_killed.py",  # 330
-    "test_reproduce_smoke.py",  # 308
+    "test_reproduce_smoke.py",  # ~480: smoke end to end (308) and killed in it (was 330 with a run of its own)
     "test_lockstep.py",  # 276
     "test_conformance.py",  # ~250 (368 before its noise perturbations went to one suite)
     "test_soft_reset.py",  # 173
@@ -32,6 +31,7 @@ LONGEST_FIRST = (
     "test_lerobot_parity.py",  # 81
     "test_cli.py",  # 61
     "test_durability.py",  # 47
+    "test_remote_openpi.py",  # ~40
 )
 
 

@@ -79,6 +79,7 @@ def make_executor(options: ExecutionOptions, spec: RunSpec, policy: Policy, suit
         suite=spec.suite,
         policy=spec.policy,
         checkpoint=spec.checkpoint,
+        policy_options=spec.policy_options,
         videos=options.videos,
         envs_per_worker=options.envs_per_worker,
     )

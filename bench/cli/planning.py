@@ -52,6 +52,8 @@ class RunRequest:
     variants: int = 1
     grid: str | None = None
     official: OfficialOptions = field(default_factory=OfficialOptions)
+    url: str | None = None  # a policy behind a server: where it is
+    profile: str | None = None  # ... and the observation profile it expects
 
 
 @dataclass
@@ -79,17 +81,49 @@ def check_ranges(episodes: int, max_steps: int | None, workers: int, seed: int) 
         fail(f"--seed must be non-negative, got {seed}")
 
 
-def build_policy_or_fail(name: str, checkpoint: str | None) -> Policy:
-    """The registered policy built from `checkpoint`; a policy that cannot be built says so in one line."""
+def build_policy_or_fail(name: str, checkpoint: str | None, **options: Any) -> Policy:
+    """The registered policy built from `checkpoint` and `options`; a policy that cannot be built (or whose server
+    does not answer) says so in one line."""
     from tlcbench.bench.executors import build_policy
     from tlcbench.bench.registry import PluginLoadError, UnknownNameError
 
     try:
-        return build_policy(name, checkpoint)
-    except (UnknownNameError, PluginLoadError, ValueError) as exc:
+        return build_policy(name, checkpoint, **options)
+    except (UnknownNameError, PluginLoadError, ValueError, ConnectionError) as exc:
         fail(str(exc))
     except Exception as exc:  # e.g. a checkpoint of another architecture: one line, not a traceback
         fail(f"cannot build policy '{name}': {type(exc).__name__}: {exc}")
+
+
+def _served_policies() -> list[str]:
+    """The registered policies that take --url (they live behind a server)."""
+    from tlcbench.bench.registry import POLICIES
+
+    served = []
+    for name in POLICIES.names():
+        try:
+            if getattr(POLICIES.get(name), "takes_url", False):
+                served.append(name)
+        except Exception:  # a broken plugin is named by its own lookup, not here
+            continue
+    return served
+
+
+def _policy_options(name: str, url: str | None, profile: str | None) -> tuple[tuple[str, Any], ...]:
+    """--url and --profile as the policy's options; refused in one line for a policy that is not behind a server."""
+    from tlcbench.bench.registry import POLICIES, PluginLoadError
+
+    given = {key: value for key, value in (("url", url), ("profile", profile)) if value is not None}
+    if not given:
+        return ()
+    try:
+        takes_url = getattr(POLICIES.get(name), "takes_url", False)
+    except PluginLoadError as exc:
+        fail(str(exc))
+    if not takes_url:
+        flags = " and ".join(f"--{key}" for key in given)
+        fail(f"policy '{name}' takes no {flags}; policies behind a server: {', '.join(_served_policies()) or 'none'}")
+    return tuple(sorted(given.items()))
 
 
 def plan_run(request: RunRequest, out: Path, *, new_folder: bool = False) -> RunPlan:
@@ -118,6 +152,7 @@ def plan_run(request: RunRequest, out: Path, *, new_folder: bool = False) -> Run
         suite = SUITES.get(r.suite)
     except (UnknownNameError, PluginLoadError, OSError) as exc:
         fail(str(exc))
+    policy_options = _policy_options(r.policy, r.url, r.profile)
     official_fields = _check_official(suite, r.official, r.perturb, r.grid)
     try:
         spec = RunSpec(
@@ -133,6 +168,7 @@ def plan_run(request: RunRequest, out: Path, *, new_folder: bool = False) -> Run
             levels=level_set,
             variants=r.variants,
             grid=r.grid,
+            policy_options=policy_options,
             **official_fields,
         )
         selected = spec.selected_tasks(suite)
@@ -141,7 +177,7 @@ def plan_run(request: RunRequest, out: Path, *, new_folder: bool = False) -> Run
             selected, note = _official_selection(spec, suite)
     except ValueError as exc:
         fail(str(exc))
-    policy = build_policy_or_fail(r.policy, r.checkpoint)
+    policy = build_policy_or_fail(r.policy, r.checkpoint, **dict(policy_options))
     try:
         for task in selected:
             policy.check_task(task)

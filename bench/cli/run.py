@@ -97,11 +97,14 @@ def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
         resume_command,
     )
     from tlcbench.bench.store import EPISODES_FILE, ResultStore, SpecMismatchError
+    from tlcbench.policies.base import ServerInfo
 
     run_id = uuid.uuid4().hex
     store = ResultStore(plan.out)
     try:
-        done = store.open(build_manifest(plan.spec, plan.policy.identity, run_id, sys.argv[1:]))
+        server = getattr(plan.policy, "server", None)  # a policy behind a server: the manifest says which
+        server = server if isinstance(server, ServerInfo) else None
+        done = store.open(build_manifest(plan.spec, plan.policy.identity, run_id, sys.argv[1:], server))
     except (SpecMismatchError, ValueError, RuntimeError) as exc:
         plan.policy.close()
         fail(str(exc))
@@ -175,6 +178,22 @@ def run(
         str | None, typer.Option(help="Suite name (see `tlcbench list suites`); a --grid brings its own.")
     ] = None,
     checkpoint: CheckpointOption = None,
+    url: Annotated[
+        str | None,
+        typer.Option(
+            help="Policies behind a server (openpi): its websocket address, e.g. ws://127.0.0.1:8000; an API key "
+            "goes in $TLCBENCH_POLICY_API_KEY, never in the URL.",
+            rich_help_panel="Policy server",
+        ),
+    ] = None,
+    profile: Annotated[
+        str | None,
+        typer.Option(
+            help="Policies behind a server: the observation profile, NAME[,FIELD=VALUE...], e.g. "
+            "openpi_libero,replan_steps=10 (default: openpi_libero).",
+            rich_help_panel="Policy server",
+        ),
+    ] = None,
     tasks: TasksOption = None,
     episodes: Annotated[
         int | None, typer.Option(help="Episodes per task and perturbation (init states 0..N-1), 1..50 (default: 5).")
@@ -320,6 +339,7 @@ def run(
     request = RunRequest(
         policy, checkpoint, suite, tasks, episodes, seed, max_steps, workers,
         image_size=image_size, perturb=perturb, levels=levels, variants=variants, grid=grid, official=official,
+        url=url, profile=profile,
     )  # fmt: skip
     plan = plan_run(request, out)
     if envs_per_worker > 1 and not getattr(plan.policy, "batches", False):
