@@ -13,15 +13,13 @@ every policy meets exactly the same scenes (paired comparisons)::
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tlcbench.policies.base import PolicyIdentity, TaskInfo
+from tlcbench.policies.base import PolicyIdentity, TaskInfo, json_digest
 
 if TYPE_CHECKING:
     from tlcbench.bench.suites.protocol import Suite
@@ -30,11 +28,6 @@ __all__ = ["MAX_EPISODES", "EpisodeSpec", "PerturbationSpec", "RunSpec"]
 
 # LIBERO ships 50 init states per task; an episode index is an init state index.
 MAX_EPISODES = 50
-
-
-def _digest(value: Any) -> str:
-    text = json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -104,7 +97,8 @@ class EpisodeSpec:
     @property
     def variant(self) -> str:
         """16 hex digits identifying the episode without the policy: every policy meets the same variant."""
-        return _digest(self._outcome_fields())
+        variant: str = json_digest(self._outcome_fields())
+        return variant
 
     @property
     def key(self) -> str:
@@ -114,7 +108,8 @@ class EpisodeSpec:
             "checkpoint": self.policy.checkpoint,
             "config_digest": self.policy.config_digest,
         }
-        return _digest({"variant": self.variant, "policy": policy})
+        key: str = json_digest({"variant": self.variant, "policy": policy})
+        return key
 
     def seeds(self) -> tuple[np.random.SeedSequence, np.random.SeedSequence, np.random.SeedSequence]:
         """Independent (env, perturbation, policy) seed sequences, a function of the run seed and the variant.

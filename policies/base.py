@@ -6,6 +6,8 @@ other way round.
 
 from __future__ import annotations
 
+import hashlib
+import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -22,7 +24,18 @@ __all__ = [
     "ServerInfo",
     "TaskInfo",
     "UnsupportedTaskError",
+    "json_digest",
 ]
+
+
+def json_digest(value: Any) -> str:
+    """16 hex digits of the sha256 of `value`'s canonical JSON: the same across processes, machines and Pythons.
+
+    Episode keys and variants (bench/episodes.py) and a served model's metadata digest use it; a value that is not
+    JSON-able is refused (TypeError), never stringified into a digest.
+    """
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,6 @@ the episode again (`--retries`), and its reset reconnects, waiting about 15 s fo
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import time
 from collections import deque
@@ -33,7 +32,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from tlcbench.policies.base import PolicyIdentity, ServerInfo, TaskInfo
+from tlcbench.policies.base import PolicyIdentity, ServerInfo, TaskInfo, json_digest
 from tlcbench.policies.remote.connection import (
     DEFAULT_REPLY_TIMEOUT_S,
     ServerUnreachableError,
@@ -73,11 +72,6 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, bytes):
         return f"<{len(value)} bytes, sha256 {hashlib.sha256(value).hexdigest()[:16]}>"
     return value
-
-
-def _digest(value: Any) -> str:
-    text = json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 class OpenPIPolicy:
@@ -122,10 +116,10 @@ class OpenPIPolicy:
             profile=self.profile.label(),
             settings=self.profile.to_dict(),
             metadata=metadata,
-            metadata_digest=_digest(metadata),
+            metadata_digest=json_digest(metadata),
         )
         served = {"wire": WIRE, "profile": self.server.settings, "metadata_digest": self.server.metadata_digest}
-        self.identity = PolicyIdentity(self.name, checkpoint, _digest(served))
+        self.identity = PolicyIdentity(self.name, checkpoint, json_digest(served))
         self._reconnect_delays_s = reconnect_delays_s
         self._queue: deque[np.ndarray] = deque()
         self._wait_s = 0.0
@@ -150,10 +144,10 @@ class OpenPIPolicy:
                 metadata = _jsonable(self._reconnect())
             finally:
                 self._wait_s += time.perf_counter() - t0
-            if _digest(metadata) != self.server.metadata_digest:
+            if json_digest(metadata) != self.server.metadata_digest:
                 self._link.close()
                 raise ServedModelChangedError(
-                    f"the server at {self.url} now sends other metadata (digest {_digest(metadata)}, this run's "
+                    f"the server at {self.url} now sends other metadata (digest {json_digest(metadata)}, this run's "
                     f"{self.server.metadata_digest}): another model is behind it"
                 )
 
