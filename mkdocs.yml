@@ -32,6 +32,7 @@ nav:
   - LIBERO-PRO: liberopro.md
   - Perturbations and plugins: perturbations.md
   - Policies and checkpoints: policies.md
+  - Serving a policy: serving.md
   - Reproducing the paper: reproduce.md
   - Reports and statistics: reports.md
   - Scale and faults: scale.md

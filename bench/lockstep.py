@@ -25,8 +25,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from tlcbench.bench.episodes import EpisodeSpec
-from tlcbench.bench.rollout import EpisodeEnv, EpisodeInterrupted, EpisodeRun, NonFiniteActionError
-from tlcbench.policies.base import TaskInfo
+from tlcbench.bench.rollout import EpisodeEnv, EpisodeInterrupted, EpisodeRun, NonFiniteActionError, note_server
+from tlcbench.policies.base import PolicyUnavailableError, TaskInfo
 
 __all__ = ["BatchPolicy", "run_lockstep"]
 
@@ -43,6 +43,25 @@ class BatchPolicy(Protocol):
         """The next action of each episode (states are updated in place)."""
 
     def needs_frame(self, step: int) -> bool: ...
+
+    # Optional: `episode_needs_frame(state, step)`, when the answer differs between episodes (a remote policy's
+    # chunk); `end_episode(state)`, told when an episode ends (a remote policy frees its connection).
+
+
+def _needs_frame(policy: BatchPolicy, state: Any, step: int) -> bool:
+    per_episode = getattr(policy, "episode_needs_frame", None)
+    return bool(per_episode(state, step)) if per_episode is not None else policy.needs_frame(step)
+
+
+def _ended(policy: BatchPolicy, state: Any, run: EpisodeRun, raised: BaseException | None) -> tuple[dict, bool]:
+    """The record of an episode that ended, and whether the policy failed it (its server's or link's failure is
+    not the policy's own: the harness runs the episode again)."""
+    end = getattr(policy, "end_episode", None)
+    if end is not None:
+        end(state)
+    record = run.finish()
+    note_server(record, policy, state)
+    return record, raised is not None and not isinstance(raised, PolicyUnavailableError)
 
 
 @dataclass
@@ -99,13 +118,13 @@ def run_lockstep(
                 state = policy.begin_episode(run.policy_seed, task)
             except Exception as exc:
                 run.fail(exc)
-                finished.append((slot, run.finish(), True))
+                finished.append((slot, run.finish(), not isinstance(exc, PolicyUnavailableError)))
                 continue
             try:
-                render = policy.needs_frame(0)
+                render = _needs_frame(policy, state, 0)
             except Exception as exc:  # the policy's own failure, as at K = 1
                 run.fail(exc)
-                finished.append((slot, run.finish(), True))
+                finished.append((slot, *_ended(policy, state, run, exc)))
                 continue
             run.policy_s += clock() - t0
             try:
@@ -113,7 +132,7 @@ def run_lockstep(
             except Exception as exc:
                 run.fail(exc)
             if run.done:
-                finished.append((slot, run.finish(), False))
+                finished.append((slot, *_ended(policy, state, run, None)))
                 continue
             live[slot] = _Slot(run, state, build_s)
             return
@@ -132,7 +151,10 @@ def run_lockstep(
         if not live:
             return
         for slot in [s for s, held in live.items() if held.own_s() > limit]:
-            spec = live.pop(slot).run.spec
+            timed_out = live.pop(slot)
+            spec = timed_out.run.spec
+            if (end := getattr(policy, "end_episode", None)) is not None:
+                end(timed_out.state)
             assert timeout_record is not None, "a timeout needs a timeout record"
             finished.append((slot, timeout_record(spec), False))
         if not live:
@@ -143,7 +165,7 @@ def run_lockstep(
             held.run.policy_s += seconds
             if slot not in raised:
                 try:
-                    render = policy.needs_frame(held.run.steps + 1)
+                    render = _needs_frame(policy, held.state, held.run.steps + 1)
                 except Exception as exc:  # the policy's own failure, as at K = 1
                     raised[slot] = exc
             if slot in raised:
@@ -158,7 +180,7 @@ def run_lockstep(
                     held.run.fail(exc)
             if held.run.done:
                 del live[slot]
-                finished.append((slot, held.run.finish(), slot in raised))
+                finished.append((slot, *_ended(policy, held.state, held.run, raised.get(slot))))
 
 
 def _drain(finished: list[tuple[int, dict[str, Any], bool]]) -> Iterator[tuple[int, dict[str, Any], bool]]:

@@ -34,7 +34,7 @@ from tlcbench.bench.videos import MEDIA_KEY, EpisodeFilm
 from tlcbench.policies.base import Policy, ServerInfo, TaskInfo
 from tlcbench.reports.record_format import STATUS_ERROR, STATUS_OK
 
-__all__ = ["EpisodeEnv", "EpisodeInterrupted", "EpisodeRun", "error_record", "run_episode"]
+__all__ = ["EpisodeEnv", "EpisodeInterrupted", "EpisodeRun", "error_record", "note_server", "run_episode"]
 
 # Server metadata larger than this (as JSON) stays in the manifest only, not in every record.
 SERVER_METADATA_MAX_CHARS = 4096
@@ -134,12 +134,13 @@ def _attach_film(record: dict[str, Any], frames: EpisodeFilm) -> None:
         record[MEDIA_KEY] = media
 
 
-def _note_server(record: dict[str, Any], policy: Any) -> None:
-    """Which server the episode's policy talked to, and how long the episode waited on it."""
+def note_server(record: dict[str, Any], policy: Any, episode: Any = None) -> None:
+    """Which server the episode's policy talked to, and how long the episode waited on it (`episode`: its state,
+    when the policy acts for several at once)."""
     server = getattr(policy, "server", None)
     if not isinstance(server, ServerInfo):  # not a ServedPolicy (or one of a plugin's own `server` attributes)
         return
-    wait_s, requests = policy.server_time()
+    wait_s, requests = policy.server_time() if episode is None else policy.server_time(episode)
     noted = {
         "wire": server.wire,
         "url": server.url,
@@ -261,5 +262,5 @@ def run_episode(
     except Exception as exc:  # any harness failure is recorded, never counted as a policy failure
         run.fail(exc)
     record = run.finish()
-    _note_server(record, policy)
+    note_server(record, policy)
     return record

@@ -294,7 +294,9 @@ class LeRobotPolicy:
         if state.step % self.n_action_steps == 0 and not all([*state.fresh, fresh][-self.n_obs_steps :]):
             # A stand-in frame may only fill queue slots that are gone before the next plan.
             raise RuntimeError(f"step {state.step}: planning from a frame that was not rendered (needs_frame ignored)")
-        return {"robot_state": observation["robot_state"], "pixels": last}, last, fresh
+        # The suite's `robot_state`, or the 8-dim state as served requests carry it (`agent_pos`, already LeRobot's).
+        state = {key: observation[key] for key in ("robot_state", "agent_pos") if key in observation}
+        return {**state, "pixels": last}, last, fresh
 
     def _primed(self, state: EpisodeState, batch: dict[str, Any]) -> dict[str, deque[Any]]:
         """A copy of the episode's queues whose observation queues are full: a new episode's are filled with its

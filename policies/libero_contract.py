@@ -66,7 +66,10 @@ def libero_to_lerobot(
     """A batch of one in LeRobot's format: `observation.images.*`, `observation.state` (1, 8), `task`."""
     from lerobot.envs.utils import preprocess_observation
 
-    raw: dict[str, Any] = {"robot_state": _batched(observation["robot_state"])}
+    # `agent_pos`: the 8 numbers themselves (a served request's `observation/state`), taken as they are.
+    raw: dict[str, Any] = {k: _batched(observation[k]) for k in ("robot_state", "agent_pos") if k in observation}
+    if not raw:
+        raise KeyError("a LIBERO observation carries robot_state (or the 8-dim agent_pos)")
     if observation.get("pixels"):
         raw["pixels"] = _batched(observation["pixels"])
     batch = preprocess_observation(raw)

@@ -26,6 +26,7 @@ LONGEST_FIRST = (
     "test_conformance.py",  # ~250 (368 before its noise perturbations went to one suite)
     "test_soft_reset.py",  # 173
     "test_ray_executor.py",  # 169
+    "test_serve.py",  # ~140: a server killed during a 2-worker run (75), served LIBERO episodes (28)
     "test_perf.py",  # 144
     "test_faults.py",  # 88
     "test_lerobot_parity.py",  # 81

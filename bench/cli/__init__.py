@@ -8,6 +8,7 @@
     gallery.py    tlcbench gallery
     perf.py       tlcbench perf
     check.py      tlcbench check
+    serve.py      tlcbench serve (a policy behind openpi's websocket wire: bench/serving/)
     options.py    what they share: the options several commands take, the one-line error exit
 
 Heavy imports (simulator, policies, rich) happen inside the commands, so `tlcbench --help` answers at once. Every
@@ -25,7 +26,7 @@ from typing import Annotated
 
 import typer
 
-from tlcbench.bench.cli import check, gallery, listing, perf, policies, reports, reproduce, run
+from tlcbench.bench.cli import check, gallery, listing, perf, policies, reports, reproduce, run, serve
 
 __all__ = ["app", "main"]
 
@@ -54,7 +55,8 @@ def _options(
     """Robustness benchmark for language-conditioned robot manipulation policies (LIBERO)."""
 
 
-for _group in (run, listing, reports, policies, reproduce, perf, gallery, check):  # the order of `tlcbench --help`
+# The order of `tlcbench --help`.
+for _group in (run, serve, listing, reports, policies, reproduce, perf, gallery, check):
     _group.register(app)
 
 

@@ -147,6 +147,11 @@ class WebsocketLink:
 
     def ask(self, message: Any) -> Any:
         """Send one request and wait for its reply (at most `reply_timeout_s`)."""
+        self.send(message)
+        return self.receive()
+
+    def send(self, message: Any) -> None:
+        """Send one request (`receive` takes its reply: several links may send first, so a server batches them)."""
         if self._connection is None:
             raise RemotePolicyError(f"the connection to {self.url} is closed")
         from websockets.exceptions import ConnectionClosed
@@ -157,6 +162,11 @@ class WebsocketLink:
         except ConnectionClosed as exc:
             self.close()
             raise RemotePolicyError(f"the server at {self.url} closed the connection ({exc})") from None
+
+    def receive(self) -> Any:
+        """The reply to the request sent (at most `reply_timeout_s`)."""
+        if self._connection is None:
+            raise RemotePolicyError(f"the connection to {self.url} is closed")
         return self._receive("a reply", self.reply_timeout_s)
 
     def _receive(self, what: str, timeout: float) -> Any:

@@ -15,7 +15,12 @@ served model in keys and records when its metadata does not. An API key comes fr
 so it is never on a command line, in the manifest or in a record.
 
 Only the frames a request carries are rendered: `needs_frame` answers True exactly when the next `act` will ask
-the server, i.e. once per executed chunk.
+the server, i.e. once per executed chunk. A server that lists tlcbench's extension (`tlcbench serve`, see
+`extension`) is used through it unless a --profile is given: every episode starts with its own seed, every step
+sends the suite's observation (images only when the served policy reads them), so the episode is the in-process one.
+
+Several episodes at once (`--envs-per-worker K`): one connection per episode in progress, each request of a step
+sent before any reply is read, so a server that batches across connections gets all K together.
 
 Faults: the server's traceback or a reply that can't be executed ends the episode as an error record that stays
 (the model's own fault); a broken link or a server that is gone is an infrastructure error, so the harness runs
@@ -28,6 +33,8 @@ import hashlib
 import os
 import time
 from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -39,9 +46,13 @@ from tlcbench.policies.remote.connection import (
     WebsocketLink,
     check_url,
 )
+from tlcbench.policies.remote.extension import EPISODE_EXTENSION, seed_to_wire, task_to_wire
 from tlcbench.policies.remote.openpi_wire import DEFAULT_MAX_BYTES
 from tlcbench.policies.remote.profiles import (
     DEFAULT_PROFILE,
+    NATIVE_PROFILE,
+    PIXEL_KEYS,
+    PROFILES,
     ObservationProfile,
     ReplyError,
     build_request,
@@ -49,7 +60,7 @@ from tlcbench.policies.remote.profiles import (
     resolve_profile,
 )
 
-__all__ = ["API_KEY_ENV", "OpenPIPolicy", "ServedModelChangedError"]
+__all__ = ["API_KEY_ENV", "OpenPIPolicy", "RemoteEpisode", "ServedModelChangedError"]
 
 API_KEY_ENV = "TLCBENCH_POLICY_API_KEY"
 WIRE = "openpi"
@@ -74,12 +85,27 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+@dataclass
+class RemoteEpisode:
+    """One episode in progress on its own connection: the chunk left to execute, what it waited on the server."""
+
+    link: WebsocketLink
+    queue: deque[np.ndarray] = field(default_factory=deque)
+    next_frame: bool = True  # whether the next request carries images (the served policy's own answer)
+    wait_s: float = 0.0
+    requests: int = 0
+    reply: Any = None  # the answer (chunk or exception) of the request in flight, until `act_batch` hands it out
+    sent_at: float = 0.0
+    step: int = 0  # actions handed out
+
+
 class OpenPIPolicy:
     """A model behind an openpi websocket policy server (--url ws://HOST:PORT), observations as its --profile."""
 
     name: ClassVar[str] = "openpi"
     takes_url: ClassVar[bool] = True  # the planner refuses --url for policies without it
     needs_privileged_state = False
+    batches: ClassVar[bool] = True  # --envs-per-worker K: K connections, their requests sent together
 
     def __init__(
         self,
@@ -100,16 +126,26 @@ class OpenPIPolicy:
                 f"policy '{self.name}' needs --url: the websocket address of an openpi policy server, "
                 "e.g. ws://127.0.0.1:8000"
             )
-        self.profile: ObservationProfile = resolve_profile(profile or DEFAULT_PROFILE)  # before connecting
+        chosen = resolve_profile(profile) if profile else None  # before connecting: a typo costs no connection
         self.url = check_url(url)
-        self.cameras = tuple(camera for _, camera in self.profile.cameras)
-        self._link = WebsocketLink(
-            self.url,
-            api_key=api_key if api_key is not None else os.environ.get(API_KEY_ENV) or None,
-            reply_timeout_s=reply_timeout_s,
-            max_bytes=max_bytes,
-        )
-        metadata = _jsonable(self._link.connect())
+        self._link_settings = {
+            "api_key": api_key if api_key is not None else os.environ.get(API_KEY_ENV) or None,
+            "reply_timeout_s": reply_timeout_s,
+            "max_bytes": max_bytes,
+        }
+        first = WebsocketLink(self.url, **self._link_settings)  # type: ignore[arg-type]
+        metadata = _jsonable(first.connect())
+        extensions = metadata.get("extensions") if isinstance(metadata.get("extensions"), list) else []
+        if chosen is not None and chosen.name == NATIVE_PROFILE and EPISODE_EXTENSION not in extensions:
+            first.close()
+            raise ValueError(
+                f"profile '{NATIVE_PROFILE}' needs a server that lists the extension {EPISODE_EXTENSION} "
+                f"(tlcbench serve); the server at {self.url} lists {extensions or 'none'}"
+            )
+        native = chosen is None and EPISODE_EXTENSION in extensions
+        self.profile: ObservationProfile = chosen or PROFILES[NATIVE_PROFILE if native else DEFAULT_PROFILE]
+        self.native = self.profile.name == NATIVE_PROFILE
+        self.cameras = self._served_cameras(metadata) if self.native else tuple(c for _, c in self.profile.cameras)
         self.server = ServerInfo(
             wire=WIRE,
             url=self.url,
@@ -121,76 +157,191 @@ class OpenPIPolicy:
         served = {"wire": WIRE, "profile": self.server.settings, "metadata_digest": self.server.metadata_digest}
         self.identity = PolicyIdentity(self.name, checkpoint, json_digest(served))
         self._reconnect_delays_s = reconnect_delays_s
-        self._queue: deque[np.ndarray] = deque()
-        self._wait_s = 0.0
-        self._requests = 0
+        self._links = [first]  # every connection opened, to close them all
+        self._idle = [first]  # connections no episode holds
+        self._episode: RemoteEpisode | None = None  # the episode of `reset` / `act`
 
-    # -- Policy protocol --
+    def _served_cameras(self, metadata: dict[str, Any]) -> tuple[str, ...]:
+        cameras = metadata.get("cameras")
+        if not isinstance(cameras, list) or not all(camera in PIXEL_KEYS for camera in cameras):
+            self.close_links()
+            raise ReplyError(f"the server at {self.url} names cameras {cameras!r}; LIBERO has {list(PIXEL_KEYS)}")
+        return tuple(cameras)
+
+    # -- Policy protocol (one episode) --
 
     def check_task(self, task: TaskInfo) -> None:
         """Every task is accepted: the model pursues whatever the prompt says."""
 
     def reset(self, seed: np.random.SeedSequence, task: TaskInfo) -> None:
-        """A new episode: the chunk left over is dropped; a link closed by an earlier fault is opened again
-        (retrying for a while: a server may be restarting), and must lead to the same model.
-
-        openpi's wire has no reset message and the seed cannot travel: a server that samples draws its own noise.
-        """
-        self._queue.clear()
-        self._wait_s, self._requests = 0.0, 0
-        if not self._link.is_open:
-            t0 = time.perf_counter()
-            try:
-                metadata = _jsonable(self._reconnect())
-            finally:
-                self._wait_s += time.perf_counter() - t0
-            if json_digest(metadata) != self.server.metadata_digest:
-                self._link.close()
-                raise ServedModelChangedError(
-                    f"the server at {self.url} now sends other metadata (digest {json_digest(metadata)}, this run's "
-                    f"{self.server.metadata_digest}): another model is behind it"
-                )
-
-    def _reconnect(self) -> dict[str, Any]:
-        """Open the link again, waiting out a server that restarts (`reconnect_delays_s` between tries)."""
-        for delay in self._reconnect_delays_s:
-            try:
-                return self._link.connect()
-            except ServerUnreachableError:
-                time.sleep(delay)
-        return self._link.connect()  # the last try's failure is the episode's (infrastructure) error
+        """A new episode (see `begin_episode`)."""
+        if self._episode is not None:
+            self.end_episode(self._episode)
+            self._episode = None
+        self._episode = self.begin_episode(seed, task)
 
     def needs_frame(self, step: int) -> bool:
-        """Whether the next `act` asks the server (its chunk is used up), so that observation needs its images.
-
-        Answered for the observation the rollout is about to take (`step` = the steps done so far), as it asks.
-        """
-        return not self._queue
+        """Whether the next `act` asks the server (its chunk is used up, or the served policy reads the images),
+        so that observation needs its images. Answered for the observation the rollout is about to take."""
+        return self._episode is None or self.episode_needs_frame(self._episode, step)
 
     def act(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
-        if not self._queue:
-            request = build_request(observation, instruction, self.profile)
-            t0 = time.perf_counter()
-            try:
-                reply = self._link.ask(request)
-            finally:
-                self._wait_s += time.perf_counter() - t0
-                self._requests += 1
-            try:
-                chunk = parse_actions(reply, self.profile)
-            except ReplyError as exc:
-                raise ReplyError(f"the reply of {self.url} cannot be executed: {exc}") from None
-            self._queue.extend(chunk[: self.profile.replan_steps])
-        action = self._queue.popleft().copy()
+        if self._episode is None:
+            raise RuntimeError("act() before reset()")
+        return self.act_batch([self._episode], [observation], [instruction])[0]
+
+    # -- Several episodes at once (bench.lockstep) --
+
+    def begin_episode(self, seed: np.random.SeedSequence, task: TaskInfo) -> RemoteEpisode:
+        """A new episode on a free connection. A connection closed by an earlier fault is opened again (retrying
+        for a while: a server may be restarting) and must lead to the same model. With tlcbench's extension the
+        server starts the episode from `seed`; openpi's plain wire has no reset and carries no seed."""
+        episode = RemoteEpisode(self._idle.pop() if self._idle else self._new_link())
+        t0 = time.perf_counter()
+        try:
+            if not episode.link.is_open:
+                self._reconnect(episode.link)
+            if self.native:
+                start = {"tlcbench/episode_start": {"seed": seed_to_wire(seed), "task": task_to_wire(task)}}
+                reply = episode.link.ask(start)
+                episode.requests += 1
+                episode.next_frame = self._frame_flag(reply)
+        except BaseException:
+            self._idle.append(episode.link)
+            raise
+        finally:
+            episode.wait_s += time.perf_counter() - t0
+        return episode
+
+    def end_episode(self, episode: RemoteEpisode) -> None:
+        """The episode is over: its connection serves the next one."""
+        if episode.link not in self._idle:
+            self._idle.append(episode.link)
+
+    def episode_needs_frame(self, episode: RemoteEpisode, step: int) -> bool:
+        return episode.next_frame if self.native else not episode.queue
+
+    def act_batch(
+        self, episodes: Sequence[RemoteEpisode], observations: Sequence[dict[str, Any]], instructions: Sequence[str]
+    ) -> list[np.ndarray]:
+        """The next action of each episode: every request sent first, then every reply read.
+
+        A failed request raises (the first failure, when several episodes asked) and keeps the others' replies, so
+        a caller that then asks for each episode alone gets each its own action or its own error, with nothing
+        sent twice.
+        """
+        asking = [i for i, e in enumerate(episodes) if e.reply is None and (self.native or not e.queue)]
+        for i in asking:
+            self._send(episodes[i], observations[i], instructions[i])
+        for i in asking:
+            self._receive(episodes[i])
+        failed = [e for e in episodes if isinstance(e.reply, BaseException)]
+        if failed:
+            if len(episodes) > 1:
+                raise failed[0].reply
+            error, failed[0].reply = failed[0].reply, None
+            raise error
+        return [self._next_action(e) for e in episodes]
+
+    def _send(self, episode: RemoteEpisode, observation: dict[str, Any], instruction: str) -> None:
+        episode.sent_at = time.perf_counter()
+        try:
+            if self.native:
+                request = {"tlcbench/step": episode.step, "observation": self._native(observation)}
+                request["prompt"] = instruction
+            else:
+                request = build_request(observation, instruction, self.profile)
+            episode.link.send(request)
+            episode.reply = _SENT
+        except Exception as exc:
+            episode.reply = exc
+        finally:
+            episode.wait_s += time.perf_counter() - episode.sent_at
+
+    def _receive(self, episode: RemoteEpisode) -> None:
+        if episode.reply is not _SENT:
+            return
+        t0 = time.perf_counter()
+        try:
+            reply = episode.link.receive()
+            chunk = parse_actions(reply, self.profile)
+            if self.native:
+                episode.next_frame = self._frame_flag(reply)
+            episode.reply = chunk
+        except ReplyError as exc:
+            episode.reply = ReplyError(f"the reply of {self.url} cannot be executed: {exc}")
+        except Exception as exc:
+            episode.reply = exc
+        finally:
+            episode.wait_s += time.perf_counter() - t0
+            episode.requests += 1
+
+    def _next_action(self, episode: RemoteEpisode) -> np.ndarray:
+        if episode.reply is not None:
+            chunk, episode.reply = episode.reply, None
+            episode.queue.extend(chunk[: self.profile.replan_steps])
+        action = episode.queue.popleft().copy()
+        episode.step += 1
         if self.profile.binarize_gripper:
             action[-1] = 1.0 if action[-1] > 0 else -1.0
         return action
 
+    def _native(self, observation: dict[str, Any]) -> dict[str, Any]:
+        """The suite's observation as the extension sends it: the robot state, and the served cameras' images if
+        the observation carries them."""
+        pixels = observation.get("pixels") or {}
+        sent: dict[str, Any] = {"robot_state": observation["robot_state"]}
+        wanted = {PIXEL_KEYS[camera] for camera in self.cameras}
+        if pixels and wanted <= set(pixels):
+            sent["pixels"] = {key: np.ascontiguousarray(pixels[key]) for key in sorted(wanted)}
+        return sent
+
+    def _frame_flag(self, reply: Any) -> bool:
+        flag = reply.get("tlcbench/needs_frame") if isinstance(reply, dict) else None
+        if not isinstance(flag, bool | np.bool_):
+            raise ReplyError(f"the server at {self.url} did not say whether the next step needs images")
+        return bool(flag)
+
+    # -- Connections --
+
+    def _new_link(self) -> WebsocketLink:
+        link = WebsocketLink(self.url, **self._link_settings)  # type: ignore[arg-type]
+        self._links.append(link)
+        return link
+
+    def _reconnect(self, link: WebsocketLink) -> None:
+        """Open `link` (again), waiting out a server that restarts (`reconnect_delays_s` between tries); it must
+        lead to the model this run evaluates."""
+        metadata = None
+        for delay in self._reconnect_delays_s:
+            try:
+                metadata = link.connect()
+                break
+            except ServerUnreachableError:
+                time.sleep(delay)
+        if metadata is None:
+            metadata = link.connect()  # the last try's failure is the episode's (infrastructure) error
+        digest = json_digest(_jsonable(metadata))
+        if digest != self.server.metadata_digest:
+            link.close()
+            raise ServedModelChangedError(
+                f"the server at {self.url} now sends other metadata (digest {digest}, this run's "
+                f"{self.server.metadata_digest}): another model is behind it"
+            )
+
+    def close_links(self) -> None:
+        for link in self._links:
+            link.close()
+
     def close(self) -> None:
-        self._link.close()
+        self.close_links()
 
     # -- What the records say of the server --
 
-    def server_time(self) -> tuple[float, int]:
-        """(seconds spent waiting on the server, requests sent) since the last reset."""
-        return self._wait_s, self._requests
+    def server_time(self, episode: RemoteEpisode | None = None) -> tuple[float, int]:
+        """(seconds spent waiting on the server, requests sent) of `episode` (default: the episode of `reset`)."""
+        episode = episode or self._episode
+        return (episode.wait_s, episode.requests) if episode is not None else (0.0, 0)
+
+
+_SENT = object()  # a request is out, its reply not read yet

@@ -30,6 +30,7 @@ from tlcbench.policies.libero_contract import LIBERO_ACTION_DIM, LIBERO_CAMERAS,
 
 __all__ = [
     "DEFAULT_PROFILE",
+    "NATIVE_PROFILE",
     "PROFILES",
     "MissingFrameError",
     "ObservationProfile",
@@ -102,7 +103,13 @@ OPENPI_LIBERO = ObservationProfile(
     name="openpi_libero",
     cameras=(("observation/image", "agentview"), ("observation/wrist_image", "robot0_eye_in_hand")),
 )
-PROFILES: Mapping[str, ObservationProfile] = {profile.name: profile for profile in (OPENPI_LIBERO,)}
+# tlcbench's own server (extension tlcbench.episode/1): the suite's observation as it is, one action per request;
+# the server's policy applies its own contract, so nothing here is rotated, resized or binarised.
+NATIVE_PROFILE = "tlcbench"
+TLCBENCH_NATIVE = ObservationProfile(
+    name=NATIVE_PROFILE, cameras=(), state_key=None, rotate_180=False, image_size=None, replan_steps=1
+)
+PROFILES: Mapping[str, ObservationProfile] = {p.name: p for p in (OPENPI_LIBERO, TLCBENCH_NATIVE)}
 DEFAULT_PROFILE = "openpi_libero"
 # Fields an override may set; the cameras are the profile's identity (a new camera list is a new profile).
 OVERRIDABLE = tuple(f.name for f in dataclasses.fields(ObservationProfile) if f.name not in ("name", "cameras"))
