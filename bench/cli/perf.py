@@ -5,6 +5,7 @@ tlcbench perf --only lazy,lerobot --max-steps 120    # some of them, longer epis
 tlcbench perf --real-size --only lazy,lerobot        # Multitask DiT at its real size instead (random weights)
 tlcbench perf --real-size --only batch --envs 1,2,4,8,16    # batched inference, Multitask DiT and SmolVLA real size
 tlcbench perf --real-size --only plan --envs 1,2,4,8,16     # the same networks' batched plans alone (no simulator)
+tlcbench perf --only remote,serve --real-size   # behind `tlcbench serve`: one worker; N workers and one server
 tlcbench perf --policy multi_task_dit --checkpoint outputs/train/x/checkpoints/last/pretrained_model
 
 Without `--checkpoint` the policies are built offline at toy size with random weights (`tlcbench.policies.tiny`):
@@ -27,10 +28,11 @@ from tlcbench.bench.cli.options import CheckpointOption, ImageSizeOption, SuiteO
 
 __all__ = ["register"]
 
-SECTIONS = ("observation", "harness", "lazy", "lerobot", "workers", "batch", "plan")
+SECTIONS = ("observation", "harness", "lazy", "lerobot", "workers", "batch", "plan", "remote", "serve")
+POLICY_SECTIONS = {"lazy", "lerobot", "workers", "batch", "plan", "remote", "serve"}
 BUDGET_MS = 5.0  # per 224x224 frame, for perturbations that run every step
 # The issue's targets on a 2-core machine.
-TARGETS = {"harness": 1.03, "lerobot": 3.0, "workers": 1.8, "batch": 2.0}
+TARGETS = {"harness": 1.03, "lerobot": 3.0, "workers": 1.8, "batch": 2.0, "remote": 0.9, "serve": 1.0}
 PAPER_CHUNKING = {"n_obs_steps": 2, "horizon": 16, "n_action_steps": 8}
 SMOLVLA_CHUNKING = {"chunk_size": 50, "n_action_steps": 50}
 SMOLVLA_REAL_SIZE = "SmolVLA, real size (SmolVLM2-500M shapes, 512x512)"  # in the batch and plan sections only
@@ -199,7 +201,7 @@ def perf(
     if "harness" in sections:
         results["harness"] = [measure.harness_vs_bare_loop(setup)]
         _print_comparison(console, results["harness"][0])
-    if not {"lazy", "lerobot", "workers", "batch", "plan"} & set(sections):
+    if not POLICY_SECTIONS & set(sections):
         return
     with tempfile.TemporaryDirectory(prefix="tlcbench-perf-") as tmp:
         if checkpoint is None:
@@ -259,6 +261,8 @@ def _run_policy_sections(
             for comparison in comparisons:
                 results.setdefault("plan", []).append(comparison)
                 _print_comparison(console, comparison)
+    if {"remote", "serve"} & set(sections):
+        _served_sections(console, setup, sections, paper_label, paper_name, paper_checkpoint, results)
     if "workers" in sections:
         live = build_policy(paper_name, str(paper_checkpoint))  # the identity names its checkpoint's digest
         identity = live.identity
@@ -267,6 +271,39 @@ def _run_policy_sections(
         comparison.notes["policy"] = paper_label
         results["workers"] = [comparison]
         _print_comparison(console, comparison)
+
+
+def _served_sections(
+    console: Any, setup: Any, sections: list[str], label: str, name: str, folder: Path, results: dict
+) -> None:
+    """The policy behind `tlcbench serve`: one worker against in process, the wire's cost per request; N workers
+    against one server, and the server alone under synthetic sessions."""
+    from rich.table import Table
+
+    from tlcbench.bench.tools import perf_serve
+
+    if "remote" in sections:
+        comparison = perf_serve.remote_vs_in_process(setup, name, folder)
+        comparison.notes["policy"] = label
+        results["remote"] = [comparison]
+        _print_comparison(console, comparison)
+        cost = perf_serve.request_overhead(setup.image_size)
+        console.print(f"one openpi request of two {setup.image_size}x{setup.image_size} images ({cost['bytes']:,.0f} "
+                      f"bytes): encode {cost['encode_ms']:.2f} ms, decode {cost['decode_ms']:.2f} ms, round trip to a "
+                      f"served zero policy {cost['round_trip_ms']:.2f} ms (medians)")  # fmt: skip
+    if "serve" in sections:
+        for comparison in perf_serve.serve_scaling(setup, name, folder):
+            comparison.notes["policy"] = label
+            results.setdefault("serve", []).append(comparison)
+            _print_comparison(console, comparison)
+        sessions = 4
+        rates = perf_serve.server_load(name, folder, sessions, (1, sessions), image_size=setup.image_size)
+        table = Table(title=f"tlcbench serve alone, {sessions} synthetic sessions ({label})", title_justify="left")
+        for column in ("--max-batch", "requests/s", "vs batch 1"):
+            table.add_column(column)
+        for batch, rate in rates.items():
+            table.add_row(str(batch), f"{rate:.1f}", f"x{rate / rates[1]:.2f}")
+        console.print(table)
 
 
 def _plan_comparisons(label: str, name: str, folder: Path, setup: Any, lockstep: tuple[int, ...]) -> list[Any]:
@@ -306,6 +343,16 @@ def _summary(console: Any, results: dict[str, list[Any]]) -> None:
         lines.append(f"2 workers vs 1: x{comparison.ratio:.2f} (target >= x1.8: {verdict}); peak memory per worker "
                      f"{comparison.notes['peak_rss_mb_1_worker']:.0f} MB alone, "
                      f"{comparison.notes['peak_rss_mb_per_worker_of_2']:.0f} MB with 2")  # fmt: skip
+    for comparison in results.get("remote", []):
+        verdict = "met" if comparison.ratio >= TARGETS["remote"] else "MISSED"
+        lines.append(f"behind a loopback server vs in process, {comparison.notes['policy']}: x{comparison.ratio:.2f} "
+                     f"episodes/hour (target >= x0.9: {verdict})")  # fmt: skip
+    for comparison in results.get("serve", []):
+        verdict = "met" if comparison.ratio >= TARGETS["serve"] else "MISSED"
+        lines.append(f"{comparison.name}: x{comparison.ratio:.2f} (target >= x1: {verdict}); simulator worker peak "
+                     f"{comparison.notes['worker_peak_mb_shared']:.0f} MB against "
+                     f"{comparison.notes['worker_peak_mb_own_policy']:.0f} MB with its own policy, server "
+                     f"{comparison.notes['server_peak_mb']:.0f} MB")  # fmt: skip
     best: dict[str, Any] = {}
     for comparison in results.get("batch", []):
         if comparison.ratio > getattr(best.get(comparison.notes["policy"]), "ratio", 0.0):

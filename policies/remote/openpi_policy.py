@@ -226,9 +226,9 @@ class OpenPIPolicy:
     ) -> list[np.ndarray]:
         """The next action of each episode: every request sent first, then every reply read.
 
-        A failed request raises (the first failure, when several episodes asked) and keeps the others' replies, so
-        a caller that then asks for each episode alone gets each its own action or its own error, with nothing
-        sent twice.
+        A failed request raises (the first failure, when several episodes asked) and keeps every reply and error,
+        so a caller that then asks for each episode alone gets each its own action or its own error, with nothing
+        sent twice; an episode that failed keeps failing (it is over).
         """
         asking = [i for i, e in enumerate(episodes) if e.reply is None and (self.native or not e.queue)]
         for i in asking:
@@ -237,10 +237,7 @@ class OpenPIPolicy:
             self._receive(episodes[i])
         failed = [e for e in episodes if isinstance(e.reply, BaseException)]
         if failed:
-            if len(episodes) > 1:
-                raise failed[0].reply
-            error, failed[0].reply = failed[0].reply, None
-            raise error
+            raise failed[0].reply  # kept on its episode: a retry of that episode alone gets it again, unsent
         return [self._next_action(e) for e in episodes]
 
     def _send(self, episode: RemoteEpisode, observation: dict[str, Any], instruction: str) -> None:
