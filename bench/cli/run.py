@@ -181,8 +181,8 @@ def run(
     url: Annotated[
         str | None,
         typer.Option(
-            help="Policies behind a server (openpi): its websocket address, e.g. ws://127.0.0.1:8000; an API key "
-            "goes in $TLCBENCH_POLICY_API_KEY, never in the URL.",
+            help="Policies behind a server (openpi, vla_eval): its websocket address, e.g. ws://127.0.0.1:8000; an "
+            "API key goes in $TLCBENCH_POLICY_API_KEY, never in the URL.",
             rich_help_panel="Policy server",
         ),
     ] = None,
@@ -190,7 +190,7 @@ def run(
         str | None,
         typer.Option(
             help="Policies behind a server: the observation profile, NAME[,FIELD=VALUE...], e.g. "
-            "openpi_libero,replan_steps=10 (default: openpi_libero).",
+            "openpi_libero,replan_steps=10 (default: the policy's own, openpi_libero or vlaeval_libero).",
             rich_help_panel="Policy server",
         ),
     ] = None,

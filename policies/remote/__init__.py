@@ -2,15 +2,19 @@
 behind a server").
 
 Three things are kept apart: the wire (`openpi_wire`: openpi's msgpack array codec; `connection`: its lock-step
-websocket), the observation profile (`profiles`: cameras, rotation, resize with padding, state, prompt key, actions
-executed per chunk) and the policy that joins them (`openpi_policy.OpenPIPolicy`, registered as `openpi`)::
+websocket; `vlaeval_wire` and `vlaeval_link`: vla-eval's envelope, codec and HELLO), the observation profile
+(`profiles`: cameras, rotation, resize with padding, state, prompt key, actions executed per chunk) and the policy
+that joins them (`openpi_policy.OpenPIPolicy`, registered as `openpi`; `vlaeval_policy.VlaEvalPolicy`, `vla_eval`)::
 
     tlcbench run --policy openpi --url ws://127.0.0.1:8000 --suite libero_object --episodes 2
+    tlcbench run --policy vla_eval --url ws://127.0.0.1:8000 --suite libero_object --episodes 2 --image-size 256
 """
 
 from tlcbench.policies.remote.connection import RemotePolicyError, ServerError, ServerUnreachableError
 from tlcbench.policies.remote.openpi_policy import OpenPIPolicy, ServedModelChangedError
 from tlcbench.policies.remote.profiles import PROFILES, ObservationProfile, ReplyError, resolve_profile
+from tlcbench.policies.remote.vlaeval_link import WrongWireError
+from tlcbench.policies.remote.vlaeval_policy import VlaEvalPolicy
 
 __all__ = [
     "PROFILES",
@@ -21,5 +25,7 @@ __all__ = [
     "ServedModelChangedError",
     "ServerError",
     "ServerUnreachableError",
+    "VlaEvalPolicy",
+    "WrongWireError",
     "resolve_profile",
 ]

@@ -36,6 +36,7 @@ __all__ = [
     "ServerUnreachableError",
     "WebsocketLink",
     "check_url",
+    "is_loopback",
 ]
 
 DEFAULT_OPEN_TIMEOUT_S = 10.0
@@ -77,7 +78,8 @@ def check_url(url: str) -> str:
     return url
 
 
-def _is_loopback(host: str) -> bool:
+def is_loopback(host: str) -> bool:
+    """Whether `host` is this machine (no proxy is asked for it)."""
     if host == "localhost":
         return True
     try:
@@ -132,14 +134,24 @@ class WebsocketLink:
                 # openpi's server runs inference inside its event loop, so it answers no ping meanwhile: our own
                 # reply timeout decides when a server is gone, not the keepalive.
                 ping_interval=None,
-                proxy=None if _is_loopback(host) else True,
+                proxy=None if is_loopback(host) else True,
                 legacy=True,  # a connection held across calls (closed by `close`), not one `with` block
             )
         except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as exc:
             raise ServerUnreachableError(
                 f"no policy server answers at {self.url} ({type(exc).__name__}: {exc})"
             ) from None
-        metadata = self._receive("its metadata", self.open_timeout_s)
+        try:
+            metadata = self._receive("its metadata", self.open_timeout_s)
+        except RemotePolicyError:
+            from tlcbench.policies.remote.vlaeval_link import WrongWireError, speaks_vlaeval
+
+            if speaks_vlaeval(self.url):  # it waits for its client's hello: vla-eval's protocol, not openpi's wire
+                raise WrongWireError(
+                    f"the server at {self.url} sent no metadata and answers GET /health as vla-eval's model servers "
+                    "do: it speaks vla-eval's protocol, use --policy vla_eval"
+                ) from None
+            raise
         if not isinstance(metadata, dict):
             self.close()
             raise ReplyError(f"the server at {self.url} sent {type(metadata).__name__} metadata, not a map")

@@ -23,7 +23,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-__all__ = ["DEFAULT_MAX_BYTES", "NUMERIC_KINDS", "WireError", "decode", "encode"]
+__all__ = ["DEFAULT_MAX_BYTES", "MAX_DIMS", "NUMERIC_KINDS", "WireError", "decode", "encode", "numeric_dtype"]
 
 # numpy dtype kinds that may travel: bool, signed int, unsigned int, float.
 NUMERIC_KINDS = frozenset("biuf")
@@ -40,7 +40,7 @@ class WireError(ValueError):
     """A message that does not follow the wire (or that our side refuses to send or read)."""
 
 
-def _numeric_dtype(value: Any, where: str) -> np.dtype[Any]:
+def numeric_dtype(value: Any, where: str) -> np.dtype[Any]:
     """The dtype named by `value` (a numpy `dtype.str`), if it is numeric."""
     if isinstance(value, bytes):
         value = value.decode("ascii", errors="replace")
@@ -84,7 +84,7 @@ def encode(message: Any) -> bytes:
 
 
 def _decode_array(obj: dict[Any, Any]) -> np.ndarray:
-    dtype = _numeric_dtype(obj.get(b"dtype"), "array")
+    dtype = numeric_dtype(obj.get(b"dtype"), "array")
     shape, data = obj.get(b"shape"), obj.get(b"data")
     if not isinstance(data, bytes):
         raise WireError(f"array: data must be bytes, got {type(data).__name__}")
@@ -100,7 +100,7 @@ def _decode_array(obj: dict[Any, Any]) -> np.ndarray:
 
 
 def _decode_scalar(obj: dict[Any, Any]) -> np.generic:
-    dtype = _numeric_dtype(obj.get(b"dtype"), "scalar")
+    dtype = numeric_dtype(obj.get(b"dtype"), "scalar")
     value = obj.get(b"data")
     if not isinstance(value, bool | int | float):
         raise WireError(f"scalar: data must be a number, got {type(value).__name__}")

@@ -3,7 +3,8 @@
 A model behind a server was trained on one convention of inputs, and the server expects exactly that one: which
 cameras under which keys, images rotated or not and resized to what, the state layout, the prompt key, how many
 actions of a returned chunk to execute before asking again. The wire (`openpi_wire`) knows none of this; a profile
-knows nothing of the wire. `openpi_libero` is openpi's own LIBERO example (pi0, pi0-FAST, pi0.5)::
+knows nothing of the wire. `openpi_libero` is openpi's own LIBERO example (pi0, pi0-FAST, pi0.5); `vlaeval_libero`
+is vla-eval's LIBERO benchmark (one action per observation: its server keeps the chunk)::
 
     profile = resolve_profile("openpi_libero")            # or "openpi_libero,replan_steps=10,image_size=256"
     request = build_request(observation, "put the bowl on the plate", profile)
@@ -69,6 +70,9 @@ class ObservationProfile:
     replan_steps: int = 5  # actions of a chunk executed before the next request (fewer if the chunk is shorter)
     action_key: str = "actions"  # the reply's (H, 7) chunk
     binarize_gripper: bool = False  # gripper command to -1 (open) or +1 (close) by its sign
+    # -- Fields added later: `to_dict` leaves them out at their defaults, so existing identities (keys) stay --
+    wire: str = "openpi"  # the wire the profile is written for; a policy of another wire refuses it
+    state_antipodal: bool = False  # axis-angle of the quaternion taken with w >= 0 (vla-eval's LIBERO default)
 
     def __post_init__(self) -> None:
         if self.replan_steps < 1:
@@ -83,6 +87,9 @@ class ObservationProfile:
         """The resolved settings, JSON-able: what the policy identity digests and the manifest stores."""
         settings = dataclasses.asdict(self)
         settings["cameras"] = [list(pair) for pair in self.cameras]
+        for name, default in LATER_FIELDS.items():
+            if settings[name] == default:
+                del settings[name]
         return settings
 
     def label(self) -> str:
@@ -102,10 +109,26 @@ OPENPI_LIBERO = ObservationProfile(
     name="openpi_libero",
     cameras=(("observation/image", "agentview"), ("observation/wrist_image", "robot0_eye_in_hand")),
 )
-PROFILES: Mapping[str, ObservationProfile] = {profile.name: profile for profile in (OPENPI_LIBERO,)}
+# vla-eval's LIBERO benchmark (its `LIBEROBenchmark.make_obs`): cameras under "images", flipped and padded-resized
+# to 256, the state as "states" with its antipodal axis-angle, one action per observation (the server keeps the
+# chunk), the gripper binarised. Which camera and state are sent is the server's to say (its HELLO).
+VLAEVAL_LIBERO = ObservationProfile(
+    name="vlaeval_libero",
+    cameras=(("agentview", "agentview"), ("wrist", "robot0_eye_in_hand")),
+    state_key="states",
+    prompt_key="task_description",
+    image_size=256,
+    replan_steps=1,
+    binarize_gripper=True,
+    wire="vla_eval",
+    state_antipodal=True,
+)
+PROFILES: Mapping[str, ObservationProfile] = {profile.name: profile for profile in (OPENPI_LIBERO, VLAEVAL_LIBERO)}
 DEFAULT_PROFILE = "openpi_libero"
-# Fields an override may set; the cameras are the profile's identity (a new camera list is a new profile).
-OVERRIDABLE = tuple(f.name for f in dataclasses.fields(ObservationProfile) if f.name not in ("name", "cameras"))
+# Fields an override may set; the cameras and the wire are the profile's identity (a new list is a new profile).
+OVERRIDABLE = tuple(f.name for f in dataclasses.fields(ObservationProfile) if f.name not in ("name", "cameras", "wire"))
+# Added after openpi_libero's identities were first written: left out of `to_dict` at these values.
+LATER_FIELDS: Mapping[str, Any] = {"wire": "openpi", "state_antipodal": False}
 
 
 def _format(value: Any) -> str:
@@ -149,13 +172,22 @@ def resolve_profile(text: str) -> ObservationProfile:
 # -- Requests --
 
 
-def axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
+def axis_angle(quat_xyzw: np.ndarray, antipodal: bool = False) -> np.ndarray:
     """A unit quaternion (x, y, z, w: robosuite's order) as an axis-angle vector, angle in [0, 2 pi].
 
     The arithmetic and its order are robosuite's `quat2axisangle`, which openpi's and LeRobot's LIBERO code both
-    use, so the state we send is theirs to the last bit.
+    use, so the state we send is theirs to the last bit. `antipodal`: the quaternion is first negated if w < 0
+    (angle in [0, pi]), as vla-eval's LIBERO benchmark does by default.
     """
     quat = np.asarray(quat_xyzw, dtype=np.float64)
+    if antipodal:  # vla-eval's `quat_to_axisangle`, in its order of operations (and numpy's arccos)
+        quat = -quat if quat[3] < 0 else quat
+        w = float(np.clip(quat[3], -1.0, 1.0))
+        sin_half = math.sqrt(1.0 - w * w)
+        if sin_half < 1e-8:
+            return np.zeros(3)
+        antipodal_result: np.ndarray = quat[:3] / sin_half * (2.0 * np.arccos(w))
+        return antipodal_result
     w = min(max(float(quat[3]), -1.0), 1.0)
     den = math.sqrt(1.0 - w * w)
     if math.isclose(den, 0.0):
@@ -164,10 +196,11 @@ def axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
     return result
 
 
-def libero_state(observation: Mapping[str, Any]) -> np.ndarray:
+def libero_state(observation: Mapping[str, Any], antipodal: bool = False) -> np.ndarray:
     """The 8-dim LIBERO state: eef position (3), axis-angle of the eef quaternion (3), gripper qpos (2)."""
     robot = observation["robot_state"]
-    parts = [np.asarray(robot["eef"]["pos"]), axis_angle(robot["eef"]["quat"]), np.asarray(robot["gripper"]["qpos"])]
+    rotation = axis_angle(robot["eef"]["quat"], antipodal)
+    parts = [np.asarray(robot["eef"]["pos"]), rotation, np.asarray(robot["gripper"]["qpos"])]
     state = np.concatenate(parts).astype(np.float64)
     if state.shape != (LIBERO_STATE_DIM,):
         raise ValueError(f"LIBERO state has shape {state.shape}, expected ({LIBERO_STATE_DIM},)")
@@ -215,7 +248,7 @@ def build_request(observation: Mapping[str, Any], instruction: str, profile: Obs
             raise MissingFrameError(f"a request needs the {camera} image, but the observation carries none")
         request[key] = prepare_image(frame, profile)
     if profile.state_key is not None:
-        request[profile.state_key] = libero_state(observation)
+        request[profile.state_key] = libero_state(observation, profile.state_antipodal)
     request[profile.prompt_key] = instruction
     return request
 
