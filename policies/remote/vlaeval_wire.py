@@ -93,7 +93,8 @@ def _encode_image(image: np.ndarray, image_format: str) -> dict[str, Any]:
 
     buffer = io.BytesIO()
     pixels = image[:, :, 0] if image.shape[2] == 1 else image  # PIL's mode L is 2-D
-    Image.fromarray(np.ascontiguousarray(pixels)).save(buffer, format=_PIL_FORMATS[image_format])
+    options = {"quality": 95} if image_format == "jpeg" else {}  # vla-eval's JPEG quality; PNG at PIL's defaults
+    Image.fromarray(np.ascontiguousarray(pixels)).save(buffer, format=_PIL_FORMATS[image_format], **options)
     return {_IMAGE: True, "format": image_format, "data": buffer.getvalue(), "shape": list(image.shape)}
 
 
