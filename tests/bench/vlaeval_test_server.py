@@ -8,7 +8,8 @@ each predict call. What it answers is chosen by the `--control` file, read at ev
 
     {"mode": "ok"}                  a (10, 7) chunk
     {"mode": "raise", "from": 2}    raise ValueError from the 2nd predict under this control on (vla-eval sends an
-                                    `error` message and keeps the connection)
+                                    `error` message and keeps the connection); with "episode": 2, only in the 2nd
+                                    episode started under this control (counting its own predicts)
     {"mode": "bad_shape"}           a chunk of shape (10, 6)
     {"mode": "nan"}                 a chunk with a NaN in row 3
     {"mode": "no_actions"}          a reply without "actions"
@@ -41,6 +42,7 @@ class DeterministicServer(PredictModelServer):
         self.log = log
         self.observation_params = observation_params
         self.counts: dict[str, int] = {}
+        self.episodes: dict[str, int] = {}
 
     def _note(self, **noted: Any) -> None:
         with self.log.open("a") as f:
@@ -55,8 +57,13 @@ class DeterministicServer(PredictModelServer):
     def get_observation_spec(self) -> dict:
         return {"agentview": IMAGE_RGB, "language": LANGUAGE, "state": STATE_EEF_POS_AA_GRIP}
 
+    def _control(self) -> str:
+        return self.control.read_text() if self.control.exists() else '{"mode": "ok"}'
+
     async def on_episode_start(self, config: dict, ctx: Any) -> None:
         self._note(kind="episode_start", payload=config)
+        text = self._control()
+        self.episodes[text] = self.episodes.get(text, 0) + 1
         await super().on_episode_start(config, ctx)
 
     async def on_episode_end(self, result: dict, ctx: Any) -> None:
@@ -87,11 +94,14 @@ class DeterministicServer(PredictModelServer):
 
     def predict(self, obs: dict, ctx: Any) -> dict:
         self._note(kind="predict", step=ctx.step)
-        text = self.control.read_text() if self.control.exists() else '{"mode": "ok"}'
+        text = self._control()
         control = json.loads(text)
         mode = control.get("mode", "ok")
-        self.counts[text] = count = self.counts.get(text, 0) + 1  # counted per control: a new one starts at 1
-        if mode == "raise" and count >= int(control.get("from", 1)):
+        episode = self.episodes.get(text, 0)
+        counter = f"{text} {episode}" if "episode" in control else text
+        self.counts[counter] = count = self.counts.get(counter, 0) + 1  # per control: a new one starts at 1
+        in_episode = control.get("episode", episode) == episode
+        if mode == "raise" and in_episode and count >= int(control.get("from", 1)):
             raise ValueError(f"test server refuses predict {count}")
         if mode == "sleep":
             time.sleep(float(control.get("s", 2.0)))

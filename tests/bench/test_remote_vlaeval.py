@@ -1,0 +1,287 @@
+"""`--policy vla_eval` against the REAL third-party server: vla-eval 0.8.0's own `PredictModelServer` (in the dev
+extra of our venv: it fits our pins) serving a small deterministic model (vlaeval_test_server.py) on loopback, as
+a process of its own.
+
+What a user relies on: one observation per env step reaches the server with 256x256 uint8 frames flipped as
+vla-eval's LIBERO benchmark flips them and the cameras and state its HELLO asked for; records say which server and
+model were evaluated and how long each episode waited; a resume is refused when another model is behind the URL;
+an `error` message, a timeout and a reply that can't be executed each end as what they are; a server of the other
+wire is named as such; a server that is not up is one line with nothing written.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import http.client
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cli_helpers import ENV, run_tlcbench
+
+from tlcbench.policies.base import PolicyUnavailableError, TaskInfo
+from tlcbench.policies.libero_contract import synthetic_observation
+from tlcbench.policies.remote import ReplyError, ServerError, VlaEvalPolicy, WrongWireError
+from tlcbench.policies.remote.connection import WebsocketLink
+
+ROOT = Path(__file__).parents[2]
+HERE = Path(__file__).parent
+BOTH = {"send_wrist_image": True, "send_state": True}
+TASK = TaskInfo("libero_object", 0, "task", "pick up the alphabet soup and place it in the basket")
+
+
+@dataclass
+class VlaEvalServer:
+    """One vlaeval_test_server.py process: its URL, the control file that picks its answers, its message log."""
+
+    url: str
+    control: Path
+    log: Path
+
+    def answer(self, **control: object) -> None:
+        self.control.write_text(json.dumps(control, sort_keys=True))
+
+    def messages(self, kind: str) -> list[dict]:
+        lines = self.log.read_text().splitlines() if self.log.exists() else []
+        return [m for m in map(json.loads, lines) if m["kind"] == kind]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _healthy(port: int, path: str) -> bool:
+    with contextlib.suppress(OSError):
+        connection = http.client.HTTPConnection("127.0.0.1", port, timeout=1)
+        connection.request("GET", path)
+        return connection.getresponse().status == 200
+    return False
+
+
+@contextlib.contextmanager
+def _process(args: list[str], port: int, health: str, log: Path) -> Iterator[None]:
+    with log.open("w") as output:
+        process = subprocess.Popen(args, stdout=output, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 30
+        while not _healthy(port, health):
+            assert process.poll() is None, log.read_text()
+            assert time.monotonic() < deadline, f"the server did not come up: {log.read_text()}"
+            time.sleep(0.1)
+        yield
+    finally:
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def _serving(folder: Path, observation_params: dict) -> Iterator[VlaEvalServer]:
+    folder.mkdir(parents=True, exist_ok=True)
+    port = _free_port()
+    server = VlaEvalServer(f"ws://127.0.0.1:{port}", folder / "control.json", folder / "messages.jsonl")
+    args = [sys.executable, str(HERE / "vlaeval_test_server.py"), "--port", str(port), "--control", str(server.control)]
+    args += ["--log", str(server.log), "--observation-params", json.dumps(observation_params)]
+    with _process(args, port, "/health", folder / "server.log"):
+        yield server
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[VlaEvalServer]:
+    with _serving(tmp_path_factory.mktemp("vlaeval-server"), BOTH) as running:
+        yield running
+
+
+# -- The client policy against the real server --
+
+
+def test_one_observation_a_step_as_vlaevals_libero_benchmark_sends_it(server: VlaEvalServer) -> None:
+    server.answer(mode="ok", test="steps")
+    policy = VlaEvalPolicy(url=server.url)
+    try:
+        hello = policy.server.metadata
+        assert (hello["model_server"], hello["protocol_version"], hello["observation_params"]) == (
+            "DeterministicServer", 1, BOTH)  # fmt: skip
+        server.log.unlink(missing_ok=True)
+        observation = synthetic_observation(np.random.default_rng(0), 256)
+        policy.reset(np.random.SeedSequence(0), TASK)
+        actions = np.stack([policy.act(observation, TASK.instruction) for _ in range(12)])
+        assert policy.server_time()[1] == 12 and policy.server_time()[0] > 0
+    finally:
+        policy.close()
+    # The server keeps the chunk of 10: it predicts at steps 0 and 10, and answers each observation with one action.
+    assert [m["step"] for m in server.messages("predict")] == [0, 10]
+    np.testing.assert_array_equal(actions[:, 6], [-1.0] * 5 + [1.0] * 5 + [-1.0, -1.0])  # -0.3 -> -1, 0.0 -> +1
+    [start] = server.messages("episode_start")
+    task = {"name": TASK.instruction, "suite": "libero_object", "task_id": 0, "task": "task"}
+    assert start["payload"]["task"] == task
+    assert [m["payload"] for m in server.messages("episode_end")] == [{"steps": 12}]  # sent at close
+    first = server.messages("observation")[0]
+    assert first["keys"] == ["images", "states", "task_description"] and first["task_description"] == TASK.instruction
+    flipped = np.ascontiguousarray(observation["pixels"]["image"][::-1, ::-1])  # 256 already: no resize
+    assert first["images"]["agentview"]["sha256"] == hashlib.sha256(flipped.tobytes()).hexdigest()
+    assert first["images"]["wrist"]["shape"] == [256, 256, 3] and first["states_dtype"] == "<f8"
+
+
+@pytest.mark.parametrize(
+    ("control", "error", "message"),
+    [
+        ({"mode": "bad_shape"}, ReplyError, r"'actions' has shape \(6,\); expected \(H, 7\)"),
+        ({"mode": "nan"}, ReplyError, r"'actions' holds NaN or inf"),
+        ({"mode": "no_actions"}, ReplyError, r"has no 'actions' \(its keys: 'velocity'\)"),
+        ({"mode": "raise", "from": 1}, ServerError, "failed: observation_failed: ValueError: test server refuses"),
+    ],
+)
+def test_unusable_replies_of_the_real_server_say_what_was_wrong(
+    server: VlaEvalServer, control: dict, error: type, message: str
+) -> None:
+    policy = VlaEvalPolicy(url=server.url)
+    observation = synthetic_observation(np.random.default_rng(0), 256)
+    server.answer(**control, test="unusable")
+    try:
+        policy.reset(np.random.SeedSequence(0), TASK)
+        with pytest.raises(error, match=message):
+            for _ in range(4):  # the NaN is in the chunk's 4th action
+                policy.act(observation, TASK.instruction)
+        server.answer(mode="ok")
+        policy.reset(np.random.SeedSequence(0), TASK)  # vla-eval keeps the connection after an error
+        assert policy.act(observation, TASK.instruction).shape == (7,)
+    finally:
+        server.answer(mode="ok")
+        policy.close()
+
+
+def test_a_silent_server_is_an_infrastructure_error_and_the_next_episode_reconnects(server: VlaEvalServer) -> None:
+    policy = VlaEvalPolicy(url=server.url, reply_timeout_s=0.3)
+    observation = synthetic_observation(np.random.default_rng(0), 256)
+    server.answer(mode="sleep", s=1.0)
+    try:
+        policy.reset(np.random.SeedSequence(0), TASK)
+        with pytest.raises(PolicyUnavailableError, match=r"no reply from .* within 0.3 s"):
+            policy.act(observation, TASK.instruction)
+        server.answer(mode="ok")
+        time.sleep(1.0)  # the late predict ends (vla-eval runs one predict at a time)
+        policy.reset(np.random.SeedSequence(0), TASK)
+        assert policy.act(observation, TASK.instruction).shape == (7,)
+    finally:
+        server.answer(mode="ok")
+        policy.close()
+
+
+@pytest.fixture(scope="module")
+def openpi_python() -> Path:
+    """.venv-openpi's interpreter (scripts/openpi_env.sh builds it once, then reuses it offline)."""
+    env = {**os.environ, "UV": str(Path(sys.executable).with_name("uv"))}
+    done = subprocess.run([ROOT / "scripts" / "openpi_env.sh"], env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return ROOT / ".venv-openpi" / "bin" / "python"
+
+
+def test_a_server_of_the_other_wire_is_named(server: VlaEvalServer, openpi_python: Path, tmp_path: Path) -> None:
+    port = _free_port()
+    args = [str(openpi_python), str(HERE / "openpi_test_server.py"), "--port", str(port)]
+    args += ["--control", str(tmp_path / "control.json"), "--log", str(tmp_path / "requests.jsonl")]
+    wrong = r"speaks openpi's wire, not vla-eval's .*: use --policy openpi"
+    with _process(args, port, "/healthz", tmp_path / "server.log"), pytest.raises(WrongWireError, match=wrong):
+        VlaEvalPolicy(url=f"ws://127.0.0.1:{port}")
+    with pytest.raises(WrongWireError, match="speaks vla-eval's protocol, use --policy vla_eval"):
+        WebsocketLink(server.url, open_timeout_s=0.5).connect()  # openpi's client waits for metadata that never comes
+
+
+# -- tlcbench run --
+
+
+def _records(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+
+
+def _error_line(done: subprocess.CompletedProcess[str]) -> str:
+    errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, done.stderr
+    return errors[0]
+
+
+RUN = ["run", "--policy", "vla_eval", "--suite", "libero_object", "--tasks", "0", "--max-steps", "11"]
+
+
+@pytest.mark.slow
+def test_a_libero_run_through_the_real_server(server: VlaEvalServer, tmp_path: Path) -> None:
+    # The second episode's second predict (its step 10) fails: one record ok, one error, in one run.
+    server.answer(mode="raise", episode=2, test="cli", **{"from": 2})
+    server.log.unlink(missing_ok=True)
+    out = tmp_path / "run"
+    command = [*RUN, "--url", server.url, "--episodes", "2", "--workers", "1", "--image-size", "256", "--videos"]
+    command += ["--out", str(out)]
+    try:
+        done = run_tlcbench(*command, env=ENV, timeout=300)
+    finally:
+        server.answer(mode="ok")
+    assert done.returncode == 0, done.stderr  # an error record is no failure of the command
+    records = _records(out)
+    assert len(records) == 2 and {r["init_state"] for r in records} == {0, 1}
+    [ok] = [r for r in records if r["status"] == "ok"]
+    [failed] = [r for r in records if r["status"] == "error"]
+    assert (ok["error"], ok["steps"], ok["server"]["requests"]) == (None, 11, 11)  # one request per step
+    assert failed["success"] is False and failed["steps"] == 10 and failed["server"]["requests"] == 11
+    assert failed["error"] == (
+        f"policy: ServerError: the server at {server.url} failed: observation_failed: ValueError: "
+        "test server refuses predict 2"
+    )
+    for record in records:
+        assert record["policy"]["name"] == "vla_eval" and record["policy"]["checkpoint"] is None
+        served = record["server"]
+        assert (served["wire"], served["url"], served["profile"]) == ("vla_eval", server.url, "vlaeval_libero")
+        assert served["metadata"]["observation_params"] == BOTH and len(served["metadata_digest"]) == 16
+        assert served["wait_s"] > 0
+    assert ok["server"]["wait_s"] <= ok["policy_s"]  # (a failed act's wait is the server's, not in policy_s)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["server"]["metadata"]["model_server"] == "DeterministicServer"
+    assert manifest["spec"]["server_metadata_digest"] == ok["server"]["metadata_digest"]
+
+    observations = server.messages("observation")
+    assert len(observations) == 22 and len(server.messages("episode_start")) == 2
+    for observation in observations:
+        for camera in ("agentview", "wrist"):  # rendered every step, never the blank stand-in of a skipped frame
+            image = observation["images"][camera]
+            assert image["shape"] == [256, 256, 3] and image["mean"] > 10
+        assert len(observation["states"]) == 8 and observation["task_description"] == ok["instruction"]
+    # The first observation's frames are the film's first frame, agentview left of the wrist camera: flipped as
+    # vla-eval flips them, and not resized at 256.
+    import cv2
+
+    first = cv2.cvtColor(cv2.imread(str(out / "frames" / f"{ok['key']}.png")), cv2.COLOR_BGR2RGB)
+    starts = [i for i, o in enumerate(observations) if o["step"] == 0]
+    sent = {observations[i]["images"]["agentview"]["sha256"] for i in starts}
+    assert hashlib.sha256(np.ascontiguousarray(first[:, :256]).tobytes()).hexdigest() in sent
+
+    # The same command resumes (nothing to run); another model behind a URL is refused in one line.
+    again = run_tlcbench(*command, env=ENV, timeout=300)
+    assert again.returncode == 0 and "0 to run" in again.stderr, again.stderr
+    with _serving(tmp_path / "other", {**BOTH, "quat_no_antipodal": True}) as other:
+        moved = [other.url if part == server.url else part for part in command]
+        refused = run_tlcbench(*moved, env=ENV, timeout=300)
+    assert refused.returncode == 2
+    assert "server_metadata_digest" in _error_line(refused) and "holds results of a different run" in refused.stderr
+    assert _records(out) == records
+
+
+def test_a_server_that_is_not_up_is_one_line_and_writes_nothing(tmp_path: Path) -> None:
+    not_up = f"ws://127.0.0.1:{_free_port()}"
+    done = run_tlcbench(*RUN, "--url", not_up, cwd=tmp_path, timeout=120)
+    assert done.returncode == 2
+    assert _error_line(done).startswith(f"error: no policy server answers at {not_up} ")
+    assert list(tmp_path.iterdir()) == []
