@@ -93,7 +93,7 @@ class VlaEvalLink:
         open_timeout_s: float = DEFAULT_OPEN_TIMEOUT_S,
         reply_timeout_s: float = DEFAULT_REPLY_TIMEOUT_S,
         max_bytes: int = DEFAULT_MAX_BYTES,
-        image_format: str = "png",
+        image_format: str = "raw",
     ) -> None:
         self.url = check_url(url)
         self.open_timeout_s = open_timeout_s
@@ -116,7 +116,7 @@ class VlaEvalLink:
         try:
             self._connection = connect(
                 self.url,
-                compression=None,  # as vla-eval: images are PNG already, deflate would only cost time
+                compression=None,  # as vla-eval: deflate would only cost time
                 open_timeout=self.open_timeout_s,
                 max_size=self.max_bytes,
                 ping_interval=None,  # as vla-eval: a server warming up a model answers no ping; our timeout decides

@@ -96,7 +96,7 @@ class VlaEvalPolicy:
         profile: str | None = None,
         reply_timeout_s: float = DEFAULT_REPLY_TIMEOUT_S,
         max_bytes: int = DEFAULT_MAX_BYTES,
-        image_format: str = "png",
+        image_format: str = "raw",
         reconnect_delays_s: tuple[float, ...] = RECONNECT_DELAYS_S,
         **options: Any,
     ) -> None:
@@ -112,7 +112,8 @@ class VlaEvalPolicy:
             raise ValueError(f"profile '{requested.name}' is for {requested.wire}'s wire, not vla-eval's")
         if requested.replan_steps != 1:
             raise ValueError("vla-eval's server keeps the chunk and answers one action a step: replan_steps must be 1")
-        # PNG (vla-eval's default) and raw are lossless: the server sees the same pixels, so not in the identity.
+        # Raw and PNG (vla-eval's default) are lossless: the server sees the same pixels, so not in the identity.
+        # Raw by default: PNG-encoding two 256x256 frames costs ~20 ms a step of our CPU and only saves bandwidth.
         self._link = VlaEvalLink(url, reply_timeout_s=reply_timeout_s, max_bytes=max_bytes, image_format=image_format)
         self.url = self._link.url
         hello = _jsonable(self._link.connect())

@@ -111,7 +111,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[VlaEvalServer]:
 
 def test_one_observation_a_step_as_vlaevals_libero_benchmark_sends_it(server: VlaEvalServer) -> None:
     server.answer(mode="ok", test="steps")
-    policy = VlaEvalPolicy(url=server.url)
+    policy = VlaEvalPolicy(url=server.url, image_format="png")  # vla-eval's own default (the run below: raw)
     try:
         hello = policy.server.metadata
         assert (hello["model_server"], hello["protocol_version"], hello["observation_params"]) == (
