@@ -39,7 +39,7 @@ import numpy as np
 
 from tlcbench.policies.base import PolicyIdentity, ServerInfo, TaskInfo, json_digest
 from tlcbench.policies.libero_contract import LIBERO_ACTION_DIM
-from tlcbench.policies.remote.connection import DEFAULT_REPLY_TIMEOUT_S, ServerUnreachableError
+from tlcbench.policies.remote.connection import DEFAULT_REPLY_TIMEOUT_S, RemotePolicyError, ServerUnreachableError
 from tlcbench.policies.remote.openpi_policy import ServedModelChangedError, _jsonable
 from tlcbench.policies.remote.openpi_wire import DEFAULT_MAX_BYTES
 from tlcbench.policies.remote.profiles import (
@@ -150,7 +150,8 @@ class VlaEvalPolicy:
         self._wait_s, self._requests = 0.0, 0
         t0 = time.perf_counter()
         try:
-            self._end_episode()
+            with contextlib.suppress(RemotePolicyError):  # a link that broke since is opened again below
+                self._end_episode()
             if not self._link.is_open:
                 hello = _jsonable(self._reconnect())
                 if json_digest(hello) != self.server.metadata_digest:

@@ -30,7 +30,7 @@ from cli_helpers import ENV, run_tlcbench
 
 from tlcbench.policies.base import PolicyUnavailableError, TaskInfo
 from tlcbench.policies.libero_contract import synthetic_observation
-from tlcbench.policies.remote import ReplyError, ServerError, VlaEvalPolicy, WrongWireError
+from tlcbench.policies.remote import ReplyError, ServedModelChangedError, ServerError, VlaEvalPolicy, WrongWireError
 from tlcbench.policies.remote.connection import WebsocketLink
 
 ROOT = Path(__file__).parents[2]
@@ -90,9 +90,9 @@ def _process(args: list[str], port: int, health: str, log: Path) -> Iterator[Non
 
 
 @contextlib.contextmanager
-def _serving(folder: Path, observation_params: dict) -> Iterator[VlaEvalServer]:
+def _serving(folder: Path, observation_params: dict, port: int | None = None) -> Iterator[VlaEvalServer]:
     folder.mkdir(parents=True, exist_ok=True)
-    port = _free_port()
+    port = port or _free_port()
     server = VlaEvalServer(f"ws://127.0.0.1:{port}", folder / "control.json", folder / "messages.jsonl")
     args = [sys.executable, str(HERE / "vlaeval_test_server.py"), "--port", str(port), "--control", str(server.control)]
     args += ["--log", str(server.log), "--observation-params", json.dumps(observation_params)]
@@ -179,6 +179,29 @@ def test_a_silent_server_is_an_infrastructure_error_and_the_next_episode_reconne
         assert policy.act(observation, TASK.instruction).shape == (7,)
     finally:
         server.answer(mode="ok")
+        policy.close()
+
+
+def test_a_server_killed_and_restarted_is_reached_again_and_another_model_refused(tmp_path: Path) -> None:
+    port = _free_port()
+    observation = synthetic_observation(np.random.default_rng(0), 256)
+    with _serving(tmp_path / "first", BOTH, port) as first:
+        policy = VlaEvalPolicy(url=first.url, reconnect_delays_s=(0.2,) * 10)
+        policy.reset(np.random.SeedSequence(0), TASK)
+        policy.act(observation, TASK.instruction)
+    try:
+        with pytest.raises(PolicyUnavailableError):  # the episode in flight: an infrastructure error, run again
+            policy.act(observation, TASK.instruction)
+        with _serving(tmp_path / "second", BOTH, port) as second:
+            policy.reset(np.random.SeedSequence(0), TASK)  # reconnects to the same model (the same HELLO)
+            assert policy.act(observation, TASK.instruction).shape == (7,)
+            assert [m["step"] for m in second.messages("observation")] == [0]
+        with pytest.raises(PolicyUnavailableError):
+            policy.act(observation, TASK.instruction)
+        other = _serving(tmp_path / "third", {"send_state": True}, port)  # another HELLO: another model
+        with other, pytest.raises(ServedModelChangedError, match="now sends another hello"):
+            policy.reset(np.random.SeedSequence(0), TASK)
+    finally:
         policy.close()
 
 
