@@ -24,8 +24,23 @@ __all__ = [
     "ServerInfo",
     "TaskInfo",
     "UnsupportedTaskError",
+    "as_json",
     "json_digest",
 ]
+
+
+def as_json(value: Any) -> Any:
+    """`value` (a served model's metadata) as JSON: numpy arrays as lists, bytes as their length and digest, keys
+    as str, so records and `json_digest` can hold it."""
+    if isinstance(value, dict):
+        return {str(k.decode() if isinstance(k, bytes) else k): as_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [as_json(v) for v in value]
+    if isinstance(value, np.ndarray | np.generic):
+        return value.tolist()
+    if isinstance(value, bytes):
+        return f"<{len(value)} bytes, sha256 {hashlib.sha256(value).hexdigest()[:16]}>"
+    return value
 
 
 def json_digest(value: Any) -> str:

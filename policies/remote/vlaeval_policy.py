@@ -37,10 +37,10 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from tlcbench.policies.base import PolicyIdentity, ServerInfo, TaskInfo, json_digest
+from tlcbench.policies.base import PolicyIdentity, ServerInfo, TaskInfo, as_json, json_digest
 from tlcbench.policies.libero_contract import LIBERO_ACTION_DIM
 from tlcbench.policies.remote.connection import DEFAULT_REPLY_TIMEOUT_S, RemotePolicyError, ServerUnreachableError
-from tlcbench.policies.remote.openpi_policy import ServedModelChangedError, _jsonable
+from tlcbench.policies.remote.openpi_policy import ServedModelChangedError
 from tlcbench.policies.remote.openpi_wire import DEFAULT_MAX_BYTES
 from tlcbench.policies.remote.profiles import (
     ObservationProfile,
@@ -116,7 +116,7 @@ class VlaEvalPolicy:
         # Raw by default: PNG-encoding two 256x256 frames costs ~20 ms a step of our CPU and only saves bandwidth.
         self._link = VlaEvalLink(url, reply_timeout_s=reply_timeout_s, max_bytes=max_bytes, image_format=image_format)
         self.url = self._link.url
-        hello = _jsonable(self._link.connect())
+        hello = as_json(self._link.connect())
         try:
             self.profile = apply_observation_params(requested, hello.get("observation_params"))
         except ValueError as exc:
@@ -153,7 +153,7 @@ class VlaEvalPolicy:
             with contextlib.suppress(RemotePolicyError):  # a link that broke since is opened again below
                 self._end_episode()
             if not self._link.is_open:
-                hello = _jsonable(self._reconnect())
+                hello = as_json(self._reconnect())
                 if json_digest(hello) != self.server.metadata_digest:
                     self._link.close()
                     raise ServedModelChangedError(
