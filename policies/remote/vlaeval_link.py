@@ -15,11 +15,13 @@ An `error` message is the model's own fault (an error record, not run again); vl
 after one, so the link stays usable. A timeout or a dropped connection is the infrastructure's
 (`RemotePolicyError`, a PolicyUnavailableError: the harness runs the episode again); the link is closed, since a
 late reply can't be told from the next one. vla-eval's protocol has no authentication: no key is sent.
+`apply_observation_params` narrows a profile to what the server's HELLO asks to be sent.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -34,7 +36,7 @@ from tlcbench.policies.remote.connection import (
     is_loopback,
 )
 from tlcbench.policies.remote.openpi_wire import DEFAULT_MAX_BYTES, WireError
-from tlcbench.policies.remote.profiles import ReplyError
+from tlcbench.policies.remote.profiles import ObservationProfile, ReplyError
 from tlcbench.policies.remote.vlaeval_wire import (
     PROTOCOL_VERSION,
     Message,
@@ -44,13 +46,37 @@ from tlcbench.policies.remote.vlaeval_wire import (
     encode_message,
 )
 
-__all__ = ["CLIENT_NAME", "VlaEvalLink", "WrongWireError", "speaks_vlaeval"]
+__all__ = ["CLIENT_NAME", "VlaEvalLink", "WrongWireError", "apply_observation_params", "speaks_vlaeval"]
 
 CLIENT_NAME = "tlcbench"
 
 
 class WrongWireError(ValueError):
     """The server at the URL speaks another wire (openpi's) or another version of vla-eval's protocol."""
+
+
+WRIST = "robot0_eye_in_hand"
+# HELLO observation_params a tlcbench run cannot honour (the controller's mode, a history of frames): refused.
+UNSUPPORTED_PARAMS = ("absolute_action", "send_video_history")
+
+
+def apply_observation_params(profile: ObservationProfile, params: Any) -> ObservationProfile:
+    """`profile` as the server's HELLO `observation_params` narrow it (vla-eval's benchmark defaults: no wrist
+    image, no state); ValueError for a setting tlcbench cannot honour."""
+    params = params if isinstance(params, dict) else {}
+    refused = [key for key in UNSUPPORTED_PARAMS if params.get(key)]
+    if refused:
+        raise ValueError(
+            f"the vla-eval model server asks for {', '.join(f'{key}=true' for key in refused)}, "
+            "which tlcbench cannot provide"
+        )
+    cameras = profile.cameras if params.get("send_wrist_image") else tuple(c for c in profile.cameras if c[1] != WRIST)
+    return dataclasses.replace(
+        profile,
+        cameras=cameras,
+        state_key=profile.state_key if params.get("send_state") else None,
+        state_antipodal=profile.state_antipodal and not params.get("quat_no_antipodal", False),
+    )
 
 
 def speaks_vlaeval(url: str, timeout_s: float = 2.0) -> bool:
@@ -159,7 +185,13 @@ class VlaEvalLink:
 
     def ask(self, observation: dict[str, Any]) -> dict[str, Any]:
         """Send one observation and wait for its action's payload (at most `reply_timeout_s`)."""
-        seq = self.send(MessageType.OBSERVATION, observation)
+        return self.receive_action(self.send(MessageType.OBSERVATION, observation))
+
+    def receive_action(self, seq: int) -> dict[str, Any]:
+        """The payload of the action answering observation `seq` (several links may send first, so that a
+        server that batches across sessions gets them together)."""
+        if self._connection is None:
+            raise RemotePolicyError(f"the connection to {self.url} is closed")
         reply = self._receive("an action", self.reply_timeout_s)
         if reply.type == MessageType.ERROR:
             # vla-eval's server: {"error": "observation_failed: ValueError: ..."}; it keeps the connection open.

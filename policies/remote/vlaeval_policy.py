@@ -5,7 +5,7 @@ A Policy like any other, as `OpenPIPolicy` is: one websocket per policy object (
 opens its own), an observation profile (`vlaeval_libero` by default) deciding what an observation carries::
 
     policy = VlaEvalPolicy(url="ws://127.0.0.1:8000")           # connects: HELLO both ways
-    policy.reset(np.random.SeedSequence(0), task)               # episode_start (episode_end of the last one first)
+    policy.reset(np.random.SeedSequence(0), task)               # episode_start (the last one's episode_end first)
     action = policy.act(observation, task.instruction)          # one observation -> one action, every step
 
 The server's HELLO decides what is sent, as in vla-eval's own LIBERO benchmark: the wrist image only if its
@@ -23,16 +23,19 @@ Faults: an `error` message (the server's predict raised) or a reply that can't b
 that stays; a broken link or a silent server is an infrastructure error (`RemotePolicyError`): the harness runs
 the episode again, and its reset reconnects, waiting about 15 s for a server that restarts.
 
-Our Policy protocol has no end-of-episode hook: `episode_end` (with the steps acted) is sent at the next reset
-and at close, and carries no success (the policy never learns it). vla-eval's predict server only drops the
-session's chunk on it, which `episode_start` does as well.
+`--envs-per-worker K` (bench.lockstep): K connections, one vla-eval session per episode in progress, the K
+observations of a step sent before any action is read, so a server with `max_batch_size` > 1 can predict them
+together. `episode_end` (the steps acted; the outcome is the harness's, never sent) goes when lockstep ends an
+episode, or at the next reset and at close (the one-episode Policy protocol has no end hook); vla-eval's predict
+server only drops the session's chunk on it, which `episode_start` does as well.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
@@ -43,42 +46,37 @@ from tlcbench.policies.remote.connection import DEFAULT_REPLY_TIMEOUT_S, RemoteP
 from tlcbench.policies.remote.openpi_policy import ServedModelChangedError
 from tlcbench.policies.remote.openpi_wire import DEFAULT_MAX_BYTES
 from tlcbench.policies.remote.profiles import (
-    ObservationProfile,
     ReplyError,
     build_request,
     parse_actions,
     resolve_profile,
 )
-from tlcbench.policies.remote.vlaeval_link import VlaEvalLink
+from tlcbench.policies.remote.vlaeval_link import VlaEvalLink, apply_observation_params
 from tlcbench.policies.remote.vlaeval_wire import MessageType
 
-__all__ = ["DEFAULT_PROFILE", "VlaEvalPolicy", "apply_observation_params"]
+__all__ = ["DEFAULT_PROFILE", "VlaEvalEpisode", "VlaEvalPolicy"]
 
 WIRE = "vla_eval"
 DEFAULT_PROFILE = "vlaeval_libero"
 RECONNECT_DELAYS_S = (0.5, 1.0, 2.0, 4.0, 8.0)  # about 15 s in all: a restarting server comes back
-WRIST = "robot0_eye_in_hand"
-# observation_params a tlcbench run cannot honour (the controller's mode, a history of frames): refused.
-UNSUPPORTED_PARAMS = ("absolute_action", "send_video_history")
 
 
-def apply_observation_params(profile: ObservationProfile, params: Any) -> ObservationProfile:
-    """`profile` as the server's HELLO `observation_params` narrow it (vla-eval's benchmark defaults: no wrist
-    image, no state); ValueError for a setting tlcbench cannot honour."""
-    params = params if isinstance(params, dict) else {}
-    refused = [key for key in UNSUPPORTED_PARAMS if params.get(key)]
-    if refused:
-        raise ValueError(
-            f"the vla-eval model server asks for {', '.join(f'{key}=true' for key in refused)}, "
-            "which tlcbench cannot provide"
-        )
-    cameras = profile.cameras if params.get("send_wrist_image") else tuple(c for c in profile.cameras if c[1] != WRIST)
-    return dataclasses.replace(
-        profile,
-        cameras=cameras,
-        state_key=profile.state_key if params.get("send_state") else None,
-        state_antipodal=profile.state_antipodal and not params.get("quat_no_antipodal", False),
-    )
+@dataclass(frozen=True)
+class _Sent:
+    """An observation is out (its seq), its action not read yet."""
+
+    seq: int
+
+
+@dataclass
+class VlaEvalEpisode:
+    """One episode in progress on its own connection (one vla-eval session): what it waited on the server."""
+
+    link: VlaEvalLink
+    wait_s: float = 0.0
+    requests: int = 0
+    steps: int = 0  # actions handed out
+    reply: Any = None  # the request in flight (`_Sent`), then its action or exception until `act_batch` hands it out
 
 
 class VlaEvalPolicy:
@@ -87,6 +85,7 @@ class VlaEvalPolicy:
     name: ClassVar[str] = "vla_eval"
     takes_url: ClassVar[bool] = True  # the planner refuses --url for policies without it
     needs_privileged_state = False
+    batches: ClassVar[bool] = True  # --envs-per-worker K: K connections (sessions), their observations sent together
 
     def __init__(
         self,
@@ -114,13 +113,18 @@ class VlaEvalPolicy:
             raise ValueError("vla-eval's server keeps the chunk and answers one action a step: replan_steps must be 1")
         # Raw and PNG (vla-eval's default) are lossless: the server sees the same pixels, so not in the identity.
         # Raw by default: PNG-encoding two 256x256 frames costs ~20 ms a step of our CPU and only saves bandwidth.
-        self._link = VlaEvalLink(url, reply_timeout_s=reply_timeout_s, max_bytes=max_bytes, image_format=image_format)
-        self.url = self._link.url
-        hello = as_json(self._link.connect())
+        self._link_settings: dict[str, Any] = {
+            "reply_timeout_s": reply_timeout_s,
+            "max_bytes": max_bytes,
+            "image_format": image_format,
+        }
+        first = VlaEvalLink(url, **self._link_settings)
+        self.url = first.url
+        hello = as_json(first.connect())
         try:
             self.profile = apply_observation_params(requested, hello.get("observation_params"))
         except ValueError as exc:
-            self._link.close()
+            first.close()
             raise ValueError(f"{exc} (server at {self.url})") from None
         self.cameras = tuple(camera for _, camera in self.profile.cameras)
         self.server = ServerInfo(
@@ -134,10 +138,9 @@ class VlaEvalPolicy:
         served = {"wire": WIRE, "profile": self.server.settings, "metadata_digest": self.server.metadata_digest}
         self.identity = PolicyIdentity(self.name, checkpoint, json_digest(served))
         self._reconnect_delays_s = reconnect_delays_s
-        self._in_episode = False
-        self._steps = 0
-        self._wait_s = 0.0
-        self._requests = 0
+        self._links = [first]  # every connection opened, to close them all
+        self._idle = [first]  # connections no episode holds
+        self._episode: VlaEvalEpisode | None = None  # the episode of `reset` (one at a time)
 
     # -- Policy protocol --
 
@@ -145,60 +148,108 @@ class VlaEvalPolicy:
         """Every task is accepted: the model pursues whatever the task description says."""
 
     def reset(self, seed: np.random.SeedSequence, task: TaskInfo) -> None:
-        """A new episode: the last one ends, a link closed by a fault is opened again (it must lead to the same
-        model) and the server hears `episode_start`. The seed cannot travel: a server that samples draws its own."""
-        self._wait_s, self._requests = 0.0, 0
-        t0 = time.perf_counter()
-        try:
-            with contextlib.suppress(RemotePolicyError):  # a link that broke since is opened again below
-                self._end_episode()
-            if not self._link.is_open:
-                hello = as_json(self._reconnect())
-                if json_digest(hello) != self.server.metadata_digest:
-                    self._link.close()
-                    raise ServedModelChangedError(
-                        f"the server at {self.url} now sends another hello (digest {json_digest(hello)}, this run's "
-                        f"{self.server.metadata_digest}): another model is behind it"
-                    )
-            # As vla-eval's LIBERO benchmark: the task's name is its instruction.
-            info = {"name": task.instruction, "suite": task.suite, "task_id": task.task_id, "task": task.name}
-            self._link.send(MessageType.EPISODE_START, {"task": info})
-            self._in_episode, self._steps = True, 0
-        finally:
-            self._wait_s += time.perf_counter() - t0
-
-    def _reconnect(self) -> dict[str, Any]:
-        """Open the link again, waiting out a server that restarts (`reconnect_delays_s` between tries)."""
-        for delay in self._reconnect_delays_s:
-            try:
-                return self._link.connect()
-            except ServerUnreachableError:
-                time.sleep(delay)
-        return self._link.connect()  # the last try's failure is the episode's (infrastructure) error
-
-    def _end_episode(self) -> None:
-        if self._in_episode and self._link.is_open:
-            self._link.send(MessageType.EPISODE_END, {"steps": self._steps})
-        self._in_episode = False
+        """A new episode (see `begin_episode`); the last one ends first."""
+        if self._episode is not None:
+            self.end_episode(self._episode)
+            self._episode = None
+        self._episode = self.begin_episode(seed, task)
 
     def needs_frame(self, step: int) -> bool:
         """True: every observation goes to the server (it keeps the chunk), so every step carries its images."""
         return True
 
     def act(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
-        request = build_request(observation, instruction, self.profile)
-        payload: dict[str, Any] = {"images": {key: request.pop(key) for key, _ in self.profile.cameras}, **request}
-        if self.profile.state_key is not None:
-            # vla-eval computes the axis-angle in float32 and the rest of the state in float64.
-            state = payload[self.profile.state_key]
-            state[3:6] = state[3:6].astype(np.float32)
+        if self._episode is None:
+            raise RuntimeError("act() before reset()")
+        return self.act_batch([self._episode], [observation], [instruction])[0]
+
+    # -- Several episodes at once (bench.lockstep): one connection, one vla-eval session each --
+
+    def begin_episode(self, seed: np.random.SeedSequence, task: TaskInfo) -> VlaEvalEpisode:
+        """A new episode on a free connection: one closed by an earlier fault is opened again (retrying for a
+        while: a server may be restarting) and must lead to the same model; the server hears `episode_start`.
+        The seed cannot travel: a server that samples draws its own noise."""
+        episode = VlaEvalEpisode(self._idle.pop() if self._idle else self._new_link())
         t0 = time.perf_counter()
         try:
-            reply = self._link.ask(payload)
+            if not episode.link.is_open:
+                self._reconnect(episode.link)
+            # As vla-eval's LIBERO benchmark: the task's name is its instruction.
+            info = {"name": task.instruction, "suite": task.suite, "task_id": task.task_id, "task": task.name}
+            episode.link.send(MessageType.EPISODE_START, {"task": info})
+        except BaseException:
+            self._idle.append(episode.link)
+            raise
         finally:
-            self._wait_s += time.perf_counter() - t0
-            self._requests += 1
-        self._steps += 1
+            episode.wait_s += time.perf_counter() - t0
+        return episode
+
+    def end_episode(self, episode: VlaEvalEpisode) -> None:
+        """The episode is over: the server hears `episode_end` (the steps acted; the outcome is the harness's),
+        and the connection serves the next episode."""
+        if episode.link.is_open:
+            with contextlib.suppress(RemotePolicyError):  # a link that broke is opened again by the next episode
+                episode.link.send(MessageType.EPISODE_END, {"steps": episode.steps})
+        if episode.link not in self._idle:
+            self._idle.append(episode.link)
+
+    def episode_needs_frame(self, episode: VlaEvalEpisode, step: int) -> bool:
+        return True
+
+    def act_batch(
+        self, episodes: Sequence[VlaEvalEpisode], observations: Sequence[dict[str, Any]], instructions: Sequence[str]
+    ) -> list[np.ndarray]:
+        """The next action of each episode: every observation sent first (a server with `max_batch_size` > 1
+        predicts them in one batch), then every action read.
+
+        A failed request raises (the first failure, when several episodes asked) and keeps the others' actions and
+        its own error, so a caller that then asks for each episode alone gets each its own action or its own error,
+        with nothing sent twice (an episode whose request failed is over: asking again repeats its error).
+        """
+        asking = [i for i, e in enumerate(episodes) if e.reply is None]
+        for i in asking:
+            self._send(episodes[i], observations[i], instructions[i])
+        for i in asking:
+            self._receive(episodes[i])
+        failed = [e for e in episodes if isinstance(e.reply, BaseException)]
+        if failed:
+            raise failed[0].reply
+        actions = []
+        for episode in episodes:
+            action, episode.reply = episode.reply, None
+            episode.steps += 1
+            actions.append(action)
+        return actions
+
+    def _send(self, episode: VlaEvalEpisode, observation: dict[str, Any], instruction: str) -> None:
+        t0 = time.perf_counter()
+        try:
+            request = build_request(observation, instruction, self.profile)
+            payload: dict[str, Any] = {"images": {key: request.pop(key) for key, _ in self.profile.cameras}}
+            if self.profile.state_key is not None:
+                # vla-eval computes the axis-angle in float32 and the rest of the state in float64.
+                state = request[self.profile.state_key]
+                state[3:6] = state[3:6].astype(np.float32)
+            episode.reply = _Sent(episode.link.send(MessageType.OBSERVATION, payload | request))
+        except Exception as exc:
+            episode.reply = exc
+        finally:
+            episode.wait_s += time.perf_counter() - t0
+
+    def _receive(self, episode: VlaEvalEpisode) -> None:
+        if not isinstance(episode.reply, _Sent):
+            return
+        t0 = time.perf_counter()
+        try:
+            episode.reply = self._action(episode.link.receive_action(episode.reply.seq))
+        except Exception as exc:
+            episode.reply = exc
+        finally:
+            episode.wait_s += time.perf_counter() - t0
+            episode.requests += 1
+
+    def _action(self, reply: dict[str, Any]) -> np.ndarray:
+        """The one action of a reply, checked, its gripper binarised as the profile says."""
         key = self.profile.action_key
         if key not in reply and "action" in reply:  # vla-eval's benchmark reads either
             reply = {key: reply["action"]}
@@ -216,13 +267,44 @@ class VlaEvalPolicy:
             action[-1] = -1.0 if action[-1] < 0 else 1.0
         return action
 
+    # -- Connections --
+
+    def _new_link(self) -> VlaEvalLink:
+        link = VlaEvalLink(self.url, **self._link_settings)
+        self._links.append(link)
+        return link
+
+    def _reconnect(self, link: VlaEvalLink) -> None:
+        """Open `link` (again), waiting out a server that restarts (`reconnect_delays_s` between tries); it must
+        lead to the model this run evaluates."""
+        hello = None
+        for delay in self._reconnect_delays_s:
+            try:
+                hello = link.connect()
+                break
+            except ServerUnreachableError:
+                time.sleep(delay)
+        if hello is None:
+            hello = link.connect()  # the last try's failure is the episode's (infrastructure) error
+        digest = json_digest(as_json(hello))
+        if digest != self.server.metadata_digest:
+            link.close()
+            raise ServedModelChangedError(
+                f"the server at {self.url} now sends another hello (digest {digest}, this run's "
+                f"{self.server.metadata_digest}): another model is behind it"
+            )
+
     def close(self) -> None:
-        with contextlib.suppress(Exception):  # a link that broke has nothing to end
-            self._end_episode()
-        self._link.close()
+        if self._episode is not None:
+            self.end_episode(self._episode)
+            self._episode = None
+        for link in self._links:
+            link.close()
 
     # -- What the records say of the server --
 
-    def server_time(self) -> tuple[float, int]:
-        """(seconds spent waiting on the server, observations sent) since the last reset."""
-        return self._wait_s, self._requests
+    def server_time(self, episode: VlaEvalEpisode | None = None) -> tuple[float, int]:
+        """(seconds spent waiting on the server, observations sent) of `episode` (default: the episode of
+        `reset`)."""
+        episode = episode or self._episode
+        return (episode.wait_s, episode.requests) if episode is not None else (0.0, 0)

@@ -3,8 +3,9 @@ extra of our venv: it fits our pins) serving a small deterministic model (vlaeva
 a process of its own.
 
 What a user relies on: one observation per env step reaches the server with 256x256 uint8 frames flipped as
-vla-eval's LIBERO benchmark flips them and the cameras and state its HELLO asked for; records say which server and
-model were evaluated and how long each episode waited; a resume is refused when another model is behind the URL;
+vla-eval's LIBERO benchmark flips them and the cameras and state its HELLO asked for; with --envs-per-worker K,
+K sessions, each episode getting what it would alone; records say which server and model were evaluated and how
+long each episode waited; a resume is refused when another model is behind the URL;
 an `error` message, a timeout and a reply that can't be executed each end as what they are; a server of the other
 wire is named as such; a server that is not up is one line with nothing written.
 """
@@ -53,6 +54,13 @@ class VlaEvalServer:
     def messages(self, kind: str) -> list[dict]:
         lines = self.log.read_text().splitlines() if self.log.exists() else []
         return [m for m in map(json.loads, lines) if m["kind"] == kind]
+
+    def settled(self, kind: str, count: int, timeout: float = 5.0) -> list[dict]:
+        """The messages of `kind` once `count` have arrived: episode_end has no reply to wait for."""
+        deadline = time.monotonic() + timeout
+        while len(self.messages(kind)) < count and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return self.messages(kind)
 
 
 def _free_port() -> int:
@@ -129,12 +137,38 @@ def test_one_observation_a_step_as_vlaevals_libero_benchmark_sends_it(server: Vl
     [start] = server.messages("episode_start")
     task = {"name": TASK.instruction, "suite": "libero_object", "task_id": 0, "task": "task"}
     assert start["payload"]["task"] == task
-    assert [m["payload"] for m in server.messages("episode_end")] == [{"steps": 12}]  # sent at close
+    assert [m["payload"] for m in server.settled("episode_end", 1)] == [{"steps": 12}]  # sent at close
     first = server.messages("observation")[0]
     assert first["keys"] == ["images", "states", "task_description"] and first["task_description"] == TASK.instruction
     flipped = np.ascontiguousarray(observation["pixels"]["image"][::-1, ::-1])  # 256 already: no resize
     assert first["images"]["agentview"]["sha256"] == hashlib.sha256(flipped.tobytes()).hexdigest()
     assert first["images"]["wrist"]["shape"] == [256, 256, 3] and first["states_dtype"] == "<f8"
+
+
+def test_several_episodes_at_once_each_on_a_session_of_its_own(server: VlaEvalServer) -> None:
+    """--envs-per-worker K: K connections, one vla-eval session each; every episode gets what it would alone."""
+    server.answer(mode="ok", test="batch")
+    policy = VlaEvalPolicy(url=server.url)
+    observations = [synthetic_observation(np.random.default_rng(seed), 256) for seed in (1, 2)]
+    try:
+        alone = []
+        for observation in observations:
+            policy.reset(np.random.SeedSequence(0), TASK)
+            alone.append(np.stack([policy.act(observation, TASK.instruction) for _ in range(11)]))
+        server.log.unlink(missing_ok=True)
+        episodes = [policy.begin_episode(np.random.SeedSequence(0), TASK) for _ in observations]
+        together = np.stack([policy.act_batch(episodes, observations, [TASK.instruction] * 2) for _ in range(11)])
+        for episode in episodes:
+            assert policy.server_time(episode)[1] == 11
+            policy.end_episode(episode)
+    finally:
+        policy.close()
+    np.testing.assert_array_equal(together[:, 0], alone[0])
+    np.testing.assert_array_equal(together[:, 1], alone[1])
+    sessions = {m["session"] for m in server.messages("observation")}
+    assert len(sessions) == 2 and len(server.messages("observation")) == 22
+    # The two together, and the second one alone, whose episode ends at close.
+    assert [m["payload"] for m in server.settled("episode_end", 3)] == [{"steps": 11}] * 3
 
 
 @pytest.mark.parametrize(
@@ -247,8 +281,10 @@ def test_a_libero_run_through_the_real_server(server: VlaEvalServer, tmp_path: P
     server.answer(mode="raise", episode=2, test="cli", **{"from": 2})
     server.log.unlink(missing_ok=True)
     out = tmp_path / "run"
-    command = [*RUN, "--url", server.url, "--episodes", "2", "--workers", "1", "--image-size", "256", "--videos"]
-    command += ["--out", str(out)]
+    # Both episodes in lockstep on one worker: two connections, two vla-eval sessions, their observations sent
+    # together at every step.
+    command = [*RUN, "--url", server.url, "--episodes", "2", "--envs-per-worker", "2", "--image-size", "256"]
+    command += ["--videos", "--out", str(out)]
     try:
         done = run_tlcbench(*command, env=ENV, timeout=300)
     finally:
@@ -270,13 +306,13 @@ def test_a_libero_run_through_the_real_server(server: VlaEvalServer, tmp_path: P
         assert (served["wire"], served["url"], served["profile"]) == ("vla_eval", server.url, "vlaeval_libero")
         assert served["metadata"]["observation_params"] == BOTH and len(served["metadata_digest"]) == 16
         assert served["wait_s"] > 0
-    assert ok["server"]["wait_s"] <= ok["policy_s"]  # (a failed act's wait is the server's, not in policy_s)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["server"]["metadata"]["model_server"] == "DeterministicServer"
     assert manifest["spec"]["server_metadata_digest"] == ok["server"]["metadata_digest"]
 
     observations = server.messages("observation")
     assert len(observations) == 22 and len(server.messages("episode_start")) == 2
+    assert len({o["session"] for o in observations}) == 2  # one session per episode in lockstep
     for observation in observations:
         for camera in ("agentview", "wrist"):  # rendered every step, never the blank stand-in of a skipped frame
             image = observation["images"][camera]

@@ -9,7 +9,7 @@ each predict call. What it answers is chosen by the `--control` file, read at ev
     {"mode": "ok"}                  a (10, 7) chunk
     {"mode": "raise", "from": 2}    raise ValueError from the 2nd predict under this control on (vla-eval sends an
                                     `error` message and keeps the connection); with "episode": 2, only in the 2nd
-                                    episode started under this control (counting its own predicts)
+                                    episode started under this control, on any session (counting its own predicts)
     {"mode": "bad_shape"}           a chunk of shape (10, 6)
     {"mode": "nan"}                 a chunk with a NaN in row 3
     {"mode": "no_actions"}          a reply without "actions"
@@ -42,7 +42,8 @@ class DeterministicServer(PredictModelServer):
         self.log = log
         self.observation_params = observation_params
         self.counts: dict[str, int] = {}
-        self.episodes: dict[str, int] = {}
+        self.episodes: dict[str, int] = {}  # episodes started under each control
+        self.ordinal: dict[str, int] = {}  # session -> the ordinal of its episode in progress under its control
 
     def _note(self, **noted: Any) -> None:
         with self.log.open("a") as f:
@@ -63,7 +64,7 @@ class DeterministicServer(PredictModelServer):
     async def on_episode_start(self, config: dict, ctx: Any) -> None:
         self._note(kind="episode_start", payload=config)
         text = self._control()
-        self.episodes[text] = self.episodes.get(text, 0) + 1
+        self.episodes[text] = self.ordinal[ctx.session_id] = self.episodes.get(text, 0) + 1
         await super().on_episode_start(config, ctx)
 
     async def on_episode_end(self, result: dict, ctx: Any) -> None:
@@ -83,6 +84,7 @@ class DeterministicServer(PredictModelServer):
         state = obs.get("states")
         self._note(
             kind="observation",
+            session=ctx.session_id,
             step=ctx.step,
             keys=sorted(obs),
             images=images,
@@ -97,7 +99,7 @@ class DeterministicServer(PredictModelServer):
         text = self._control()
         control = json.loads(text)
         mode = control.get("mode", "ok")
-        episode = self.episodes.get(text, 0)
+        episode = self.ordinal.get(ctx.session_id, 0)
         counter = f"{text} {episode}" if "episode" in control else text
         self.counts[counter] = count = self.counts.get(counter, 0) + 1  # per control: a new one starts at 1
         in_episode = control.get("episode", episode) == episode

@@ -19,7 +19,7 @@ from vla_eval.rotation import quat_to_axisangle
 
 from tlcbench.policies.remote.openpi_wire import WireError
 from tlcbench.policies.remote.profiles import axis_angle, resolve_profile
-from tlcbench.policies.remote.vlaeval_policy import apply_observation_params
+from tlcbench.policies.remote.vlaeval_link import apply_observation_params
 from tlcbench.policies.remote.vlaeval_wire import (
     MAX_IMAGE_PIXELS,
     MessageType,
