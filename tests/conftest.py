@@ -33,7 +33,7 @@ LONGEST_FIRST = (
     "test_cli.py",  # 61
     "test_durability.py",  # 47
     "test_remote_openpi.py",  # ~40
-    "test_remote_vlaeval.py",  # ~30 (2026-12-18: one LIBERO run of 2 episodes, its resume and a refused one)
+    "test_remote_vlaeval.py",  # ~30-35: one LIBERO run of 2 episodes in lockstep (22-24), its resume, a refused one
 )
 
 
