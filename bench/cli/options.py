@@ -24,10 +24,12 @@ __all__ = [
     "MaxStepsOption",
     "PerturbOption",
     "PolicyOption",
+    "ProfileOption",
     "SeedOption",
     "SuiteOption",
     "TaskOption",
     "TasksOption",
+    "UrlOption",
     "fail",
     "parse_task_ids",
     "warn",
@@ -76,3 +78,20 @@ PerturbOption = Annotated[
     ),
 ]
 LevelsOption = Annotated[str, typer.Option(help="Severity levels: 1-5, 3 or 1,3,5.", rich_help_panel="Perturbations")]
+UrlOption = Annotated[
+    str | None,
+    typer.Option(
+        help="Policies behind a server (openpi, vla_eval): its websocket address, e.g. ws://127.0.0.1:8000; an "
+        "API key goes in $TLCBENCH_POLICY_API_KEY, never in the URL.",
+        rich_help_panel="Policy server",
+    ),
+]
+ProfileOption = Annotated[
+    str | None,
+    typer.Option(
+        help="Policies behind a server: the observation profile, NAME[,FIELD=VALUE...], e.g. "
+        "openpi_libero,replan_steps=10 (default: the policy's own: openpi_libero, or tlcbench against a "
+        "`tlcbench serve`; vlaeval_libero).",
+        rich_help_panel="Policy server",
+    ),
+]

@@ -22,9 +22,11 @@ from tlcbench.bench.cli.options import (
     ImageSizeOption,
     MaxStepsOption,
     PolicyOption,
+    ProfileOption,
     SeedOption,
     SuiteOption,
     TasksOption,
+    UrlOption,
     fail,
 )
 from tlcbench.bench.cli.planning import RunRequest, build_policy_or_fail, plan_run
@@ -110,6 +112,8 @@ def record(
     suite: SuiteOption,
     out: Annotated[Path, typer.Option(help="New folder for the LeRobotDataset.", show_default=False)],
     checkpoint: CheckpointOption = None,
+    url: UrlOption = None,
+    profile: ProfileOption = None,
     tasks: TasksOption = None,
     episodes: EpisodesOption = 5,
     seed: SeedOption = 0,
@@ -123,7 +127,9 @@ def record(
     """
     from tlcbench.bench.tools.recording import write_dataset
 
-    request = RunRequest(policy, checkpoint, suite, tasks, episodes, seed, max_steps, image_size=image_size)
+    request = RunRequest(
+        policy, checkpoint, suite, tasks, episodes, seed, max_steps, image_size=image_size, url=url, profile=profile
+    )
     plan = plan_run(request, out, new_folder=True)
     wrote = write_dataset(plan.policy, plan.suite, plan.episodes, plan.spec.image_size, out, videos)
     typer.echo(

@@ -18,8 +18,10 @@ from tlcbench.bench.cli.options import (
     MaxStepsOption,
     PerturbOption,
     PolicyOption,
+    ProfileOption,
     SeedOption,
     TasksOption,
+    UrlOption,
     fail,
 )
 from tlcbench.bench.cli.planning import OfficialOptions, RunPlan, RunRequest, plan_run
@@ -178,22 +180,8 @@ def run(
         str | None, typer.Option(help="Suite name (see `tlcbench list suites`); a --grid brings its own.")
     ] = None,
     checkpoint: CheckpointOption = None,
-    url: Annotated[
-        str | None,
-        typer.Option(
-            help="Policies behind a server (openpi, vla_eval): its websocket address, e.g. ws://127.0.0.1:8000; an "
-            "API key goes in $TLCBENCH_POLICY_API_KEY, never in the URL.",
-            rich_help_panel="Policy server",
-        ),
-    ] = None,
-    profile: Annotated[
-        str | None,
-        typer.Option(
-            help="Policies behind a server: the observation profile, NAME[,FIELD=VALUE...], e.g. "
-            "openpi_libero,replan_steps=10 (default: the policy's own, openpi_libero or vlaeval_libero).",
-            rich_help_panel="Policy server",
-        ),
-    ] = None,
+    url: UrlOption = None,
+    profile: ProfileOption = None,
     tasks: TasksOption = None,
     episodes: Annotated[
         int | None, typer.Option(help="Episodes per task and perturbation (init states 0..N-1), 1..50 (default: 5).")

@@ -6,7 +6,6 @@ tlcbench run --policy openpi --url ws://127.0.0.1:8000 --suite libero_object --w
 
 from __future__ import annotations
 
-import ipaddress
 import os
 from typing import Annotated
 
@@ -17,15 +16,6 @@ from tlcbench.bench.cli.options import CheckpointOption, PolicyOption, SeedOptio
 __all__ = ["register"]
 
 API_KEY_ENV = "TLCBENCH_POLICY_API_KEY"  # the client's variable too: one secret, never on a command line
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def serve(
@@ -55,6 +45,7 @@ def serve(
     from tlcbench.bench.cli.planning import build_policy_or_fail
     from tlcbench.bench.serving.model import ServedModel
     from tlcbench.bench.serving.server import PolicyServer
+    from tlcbench.policies.remote.connection import is_loopback
 
     if not 0 <= port <= 65535:
         fail(f"--port must be in 0..65535, got {port}")
@@ -65,7 +56,7 @@ def serve(
     if seed < 0:
         fail(f"--seed must be non-negative, got {seed}")
     api_key = os.environ.get(API_KEY_ENV) or None
-    if not _is_loopback(host) and api_key is None:
+    if not is_loopback(host) and api_key is None:
         warn(f"serving on {host} without an API key: anyone who reaches it can use the policy (set ${API_KEY_ENV})")
     options = {"device": device} if device is not None else {}
     loaded = build_policy_or_fail(policy, checkpoint, **options)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import statistics
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from tlcbench.bench.episodes import EpisodeSpec, RunSpec
+from tlcbench.bench.executors import WorkerSetup
 from tlcbench.bench.registry import SUITES
 from tlcbench.bench.rollout import run_episode
 from tlcbench.bench.suites.libero import CAMERA_KEYS, NOOP_ACTION, SETTLE_STEPS, LiberoTaskEnv, control_env, init_states
@@ -35,9 +36,13 @@ from tlcbench.reports.record_format import has_outcome
 __all__ = [
     "Comparison",
     "PerfSetup",
+    "alternate",
     "harness_vs_bare_loop",
     "lazy_vs_eager",
     "observation_costs",
+    "peak_rss_mb",
+    "pool_rate",
+    "steady_rate",
     "tlcbench_vs_lerobot",
     "workers_scaling",
 ]
@@ -95,7 +100,7 @@ class Comparison:
         return statistics.median(self.candidate_values)
 
 
-def _alternate(repeats: int, first: Callable[[], float], second: Callable[[], float]) -> tuple[list[float], ...]:
+def alternate(repeats: int, first: Callable[[], float], second: Callable[[], float]) -> tuple[list[float], ...]:
     """Run the two measurements `repeats` times, swapping their order every repeat."""
     a, b = [], []
     for r in range(repeats):
@@ -188,7 +193,7 @@ def harness_vs_bare_loop(setup: PerfSetup) -> Comparison:
     try:
         harness()  # builds the env and does its hard reset
         # The two sides differ by a few percent at most while a 2-core machine's noise is of that size: more pairs.
-        bare_s, harness_s = _alternate(2 * setup.repeats + 1, bare_loop, harness)
+        bare_s, harness_s = alternate(2 * setup.repeats + 1, bare_loop, harness)
     finally:
         env.close()
         bare.close()
@@ -222,7 +227,7 @@ def lazy_vs_eager(setup: PerfSetup, policy: Any, label: str) -> Comparison:
 
     try:
         run_episode(env, policy, specs[0], task)  # env build and first hard reset, outside the comparison
-        eager_s, lazy_s = _alternate(setup.repeats, episode(True), episode(False))
+        eager_s, lazy_s = alternate(setup.repeats, episode(True), episode(False))
     finally:
         env.close()
     steps = sum(r["steps"] for r in records[True])
@@ -270,7 +275,7 @@ def tlcbench_vs_lerobot(setup: PerfSetup, name: str, checkpoint: Path) -> Compar
 
     try:
         env.reset(seed=setup.seed, options={"init_state": 0})  # built and reset once, as lerobot_eval's env is
-        lerobot_rate, tlcbench_rate = _alternate(setup.repeats, lerobot, tlcbench)
+        lerobot_rate, tlcbench_rate = alternate(setup.repeats, lerobot, tlcbench)
     finally:
         env.close()
         policy.close()
@@ -284,7 +289,7 @@ def tlcbench_vs_lerobot(setup: PerfSetup, name: str, checkpoint: Path) -> Compar
 # -- worker processes --
 
 
-def _steady_rate(arrivals: list[float], workers: int) -> float:
+def steady_rate(arrivals: list[float], workers: int) -> float:
     """Episodes per hour after every worker has finished its first episode (process start and build excluded)."""
     arrivals = sorted(arrivals)
     done = len(arrivals) - workers
@@ -293,7 +298,7 @@ def _steady_rate(arrivals: list[float], workers: int) -> float:
     return done / (arrivals[-1] - arrivals[workers - 1]) * 3600
 
 
-def _peak_rss_mb(pid: int) -> float:
+def peak_rss_mb(pid: int) -> float:
     """The peak resident memory (VmHWM) of a live process, in MB; 0 once it is gone."""
     try:
         with open(f"/proc/{pid}/status") as status:
@@ -305,28 +310,30 @@ def _peak_rss_mb(pid: int) -> float:
     return 0.0
 
 
-def _pool_rate(
-    setup: PerfSetup, name: str, checkpoint: Path | None, workers: int, identity: PolicyIdentity
-) -> tuple[float, float]:
-    """(steady-state episodes per hour, peak MB of the largest worker) of a process pool of `workers`."""
+def pool_rate(
+    setup: PerfSetup, worker_setup: WorkerSetup, workers: int, identity: PolicyIdentity, watch: Sequence[int] = ()
+) -> tuple[float, float, float]:
+    """(steady-state episodes per hour, peak MB of the largest worker, peak MB of the largest `watch` process)
+    of a process pool of `workers`, 4 episodes a worker (a slot: `envs_per_worker` in lockstep count as many)."""
     import multiprocessing
 
-    from tlcbench.bench.executors import ProcessPoolExecutor, WorkerSetup
+    from tlcbench.bench.executors import ProcessPoolExecutor
 
-    specs = setup.specs(identity, episodes=4 * workers)
-    folder = str(checkpoint) if checkpoint else None
-    pool = ProcessPoolExecutor(WorkerSetup(suite=setup.suite, policy=name, checkpoint=folder), workers=workers)
-    arrivals, peak = [], 0.0
+    slots = workers * worker_setup.envs_per_worker
+    specs = setup.specs(identity, episodes=4 * slots)
+    pool = ProcessPoolExecutor(worker_setup, workers=workers)
+    arrivals, peak, watched = [], 0.0, 0.0
     try:
         for record in pool.run(specs):
             if not has_outcome(record):
                 raise RuntimeError(f"worker episode failed: {record['error']}")
             arrivals.append(time.perf_counter())
             # Sampled while the workers live: their peaks so far (the last sample holds the whole run's).
-            peak = max([peak, *(_peak_rss_mb(p.pid) for p in multiprocessing.active_children() if p.pid)])
+            peak = max([peak, *(peak_rss_mb(p.pid) for p in multiprocessing.active_children() if p.pid)])
+            watched = max([watched, *(peak_rss_mb(pid) for pid in watch)])
     finally:
         pool.close()
-    return _steady_rate(arrivals, workers), peak
+    return steady_rate(arrivals, slots), peak, watched
 
 
 def workers_scaling(setup: PerfSetup, name: str, checkpoint: Path | None, identity: PolicyIdentity) -> Comparison:
@@ -335,13 +342,14 @@ def workers_scaling(setup: PerfSetup, name: str, checkpoint: Path | None, identi
 
     def rate(workers: int) -> Callable[[], float]:
         def measure() -> float:
-            value, peak = _pool_rate(setup, name, checkpoint, workers, identity)
+            own = WorkerSetup(suite=setup.suite, policy=name, checkpoint=str(checkpoint) if checkpoint else None)
+            value, peak, _ = pool_rate(setup, own, workers, identity)
             peaks[workers] = max(peaks[workers], peak)
             return value
 
         return measure
 
-    one, two = _alternate(setup.repeats, rate(1), rate(2))
+    one, two = alternate(setup.repeats, rate(1), rate(2))
     return Comparison(
         "1 vs 2 worker processes", "1 worker", "2 workers", tuple(one), tuple(two), unit="episodes/hour",
         higher_is_better=True,

@@ -103,7 +103,7 @@ def batch_scaling(
     rates: dict[int, list[float]] = {k: [] for k in envs}
     try:
         for r in range(setup.repeats):
-            for k in envs if r % 2 == 0 else tuple(reversed(envs)):  # alternate the order, as `_alternate` does
+            for k in envs if r % 2 == 0 else tuple(reversed(envs)):  # alternate the order, as `alternate` does
                 log = _ActionLog(policy)
                 worker = Worker(log, suite, envs_per_worker=k)  # type: ignore[arg-type]
                 try:

@@ -11,7 +11,7 @@ serve:  N worker processes, each with its own policy, against N workers that loa
     with serving("multi_task_dit", checkpoint, max_batch=4) as server: ...   # `tlcbench serve` in a subprocess
 
 Every server here is a `tlcbench serve` process on loopback, as a user starts it; the simulators are the
-harness's own workers. Rates are steady-state ones (`perf._steady_rate`: after every worker's first episode).
+harness's own workers. Rates are steady-state ones (`perf.steady_rate`: after every worker's first episode).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from tlcbench.bench.tools.perf import Comparison, PerfSetup, _alternate, _peak_rss_mb, _steady_rate
+from tlcbench.bench.tools.perf import Comparison, PerfSetup, alternate, pool_rate
 from tlcbench.policies.libero_contract import synthetic_observation
 from tlcbench.policies.remote.extension import seed_to_wire
 
@@ -96,7 +96,7 @@ def remote_vs_in_process(setup: PerfSetup, name: str, checkpoint: Path) -> Compa
         with serving(name, checkpoint) as server:
             remote = OpenPIPolicy(url=server.url)
             try:
-                inside, served = _alternate(
+                inside, served = alternate(
                     setup.repeats, lambda: _worker_rate(setup, local), lambda: _worker_rate(setup, remote)
                 )
             finally:
@@ -154,28 +154,6 @@ def request_overhead(size: int = 224, requests: int = 50) -> dict[str, float]:
 # -- serve --
 
 
-def _pool_rate(setup: PerfSetup, worker_setup: Any, workers: int, identity: Any, extra: list[int]) -> tuple:
-    """(steady-state episodes per hour, peak MB of the largest worker, peak MB of the `extra` processes)."""
-    import multiprocessing
-
-    from tlcbench.bench.executors import ProcessPoolExecutor
-    from tlcbench.reports.record_format import has_outcome
-
-    specs = setup.specs(identity, episodes=4 * workers * worker_setup.envs_per_worker)
-    pool = ProcessPoolExecutor(worker_setup, workers=workers)
-    arrivals, peak, others = [], 0.0, 0.0
-    try:
-        for record in pool.run(specs):
-            if not has_outcome(record):
-                raise RuntimeError(f"worker episode failed: {record['error']}")
-            arrivals.append(time.perf_counter())
-            peak = max([peak, *(_peak_rss_mb(p.pid) for p in multiprocessing.active_children() if p.pid)])
-            others = max([others, *(_peak_rss_mb(pid) for pid in extra)])
-    finally:
-        pool.close()
-    return _steady_rate(arrivals, workers * worker_setup.envs_per_worker), peak, others
-
-
 def serve_scaling(
     setup: PerfSetup, name: str, checkpoint: Path, workers: int = 2, envs_per_worker: int = 2
 ) -> list[Comparison]:
@@ -199,7 +177,7 @@ def serve_scaling(
             shared = WorkerSetup(suite=setup.suite, policy="openpi", policy_options=(("url", server.url),),
                                  envs_per_worker=k)  # fmt: skip
             sides = {"own": (own, identity), label: (shared, remote_identity)}
-            mine, theirs = _alternate(
+            mine, theirs = alternate(
                 setup.repeats, _rate_of(setup, sides, "own", workers, server.pid, peaks),
                 _rate_of(setup, sides, label, workers, server.pid, peaks),
             )  # fmt: skip
@@ -218,7 +196,7 @@ def _rate_of(setup: PerfSetup, sides: dict[str, tuple[Any, Any]], label: str, wo
 
     def run() -> float:
         worker_setup, identity = sides[label]
-        rate, worker_mb, server_mb = _pool_rate(setup, worker_setup, workers, identity, [server_pid])
+        rate, worker_mb, server_mb = pool_rate(setup, worker_setup, workers, identity, [server_pid])
         peaks[label] = (max(worker_mb, peaks.get(label, (0.0, 0.0))[0]), server_mb)
         return rate
 

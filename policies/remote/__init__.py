@@ -11,7 +11,8 @@ that joins them (`openpi_policy.OpenPIPolicy`, registered as `openpi`; `vlaeval_
 """
 
 from tlcbench.policies.remote.connection import RemotePolicyError, ServerError, ServerUnreachableError
-from tlcbench.policies.remote.openpi_policy import OpenPIPolicy, ServedModelChangedError
+from tlcbench.policies.remote.links import ServedModelChangedError
+from tlcbench.policies.remote.openpi_policy import OpenPIPolicy
 from tlcbench.policies.remote.profiles import PROFILES, ObservationProfile, ReplyError, resolve_profile
 from tlcbench.policies.remote.vlaeval_link import WrongWireError
 from tlcbench.policies.remote.vlaeval_policy import VlaEvalPolicy

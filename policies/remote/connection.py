@@ -37,6 +37,7 @@ __all__ = [
     "WebsocketLink",
     "check_url",
     "is_loopback",
+    "receive_frame",
 ]
 
 DEFAULT_OPEN_TIMEOUT_S = 10.0
@@ -91,6 +92,25 @@ def is_loopback(host: str) -> bool:
 def _last_line(text: str) -> str:
     lines = [line.strip() for line in text.strip().splitlines() if line.strip()]
     return lines[-1] if lines else "(empty)"
+
+
+def receive_frame(link: Any, connection: Any, what: str, timeout: float) -> str | bytes:
+    """The next frame of `link`'s websocket `connection` within `timeout` seconds. Without one the link is done
+    (`link.close()`: a late reply would be taken for the next request's): RemotePolicyError, or ReplyError when
+    our side closed it for a frame over `link.max_bytes`."""
+    from websockets.exceptions import ConnectionClosed
+
+    try:
+        frame: str | bytes = connection.recv(timeout=timeout)
+    except TimeoutError:
+        link.close()
+        raise RemotePolicyError(f"no reply from {link.url} within {timeout:g} s (waiting for {what})") from None
+    except ConnectionClosed as exc:
+        link.close()
+        if exc.sent is not None and exc.sent.code == MESSAGE_TOO_BIG:  # we closed it: the reply is too large
+            raise ReplyError(f"{what} of {link.url} is over the limit of {link.max_bytes:,} bytes") from None
+        raise RemotePolicyError(f"the server at {link.url} closed the connection ({exc})") from None
+    return frame
 
 
 class WebsocketLink:
@@ -182,18 +202,7 @@ class WebsocketLink:
         return self._receive("a reply", self.reply_timeout_s)
 
     def _receive(self, what: str, timeout: float) -> Any:
-        from websockets.exceptions import ConnectionClosed
-
-        try:
-            frame = self._connection.recv(timeout=timeout)
-        except TimeoutError:
-            self.close()  # a late reply would be taken for the next request's: the link is done
-            raise RemotePolicyError(f"no reply from {self.url} within {timeout:g} s (waiting for {what})") from None
-        except ConnectionClosed as exc:
-            self.close()
-            if exc.sent is not None and exc.sent.code == MESSAGE_TOO_BIG:  # we closed it: the reply is too large
-                raise ReplyError(f"{what} of {self.url} is over the limit of {self.max_bytes:,} bytes") from None
-            raise RemotePolicyError(f"the server at {self.url} closed the connection ({exc})") from None
+        frame = receive_frame(self, self._connection, what, timeout)
         if isinstance(frame, str):
             # openpi's server: its traceback as text, then close code 1011.
             self.close()

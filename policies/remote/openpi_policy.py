@@ -29,7 +29,6 @@ the episode again (`--retries`), and its reset reconnects, waiting about 15 s fo
 
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from collections import deque
@@ -39,14 +38,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from tlcbench.policies.base import PolicyIdentity, ServerInfo, TaskInfo, json_digest
+from tlcbench.policies.base import PolicyIdentity, ServerInfo, TaskInfo, as_json, json_digest
 from tlcbench.policies.remote.connection import (
     DEFAULT_REPLY_TIMEOUT_S,
-    ServerUnreachableError,
     WebsocketLink,
     check_url,
 )
 from tlcbench.policies.remote.extension import EPISODE_EXTENSION, seed_to_wire, task_to_wire
+from tlcbench.policies.remote.links import RECONNECT_DELAYS_S, LinkPool, RemoteEpisodes, ServedModelChangedError
 from tlcbench.policies.remote.openpi_wire import DEFAULT_MAX_BYTES
 from tlcbench.policies.remote.profiles import (
     DEFAULT_PROFILE,
@@ -64,25 +63,6 @@ __all__ = ["API_KEY_ENV", "OpenPIPolicy", "RemoteEpisode", "ServedModelChangedEr
 
 API_KEY_ENV = "TLCBENCH_POLICY_API_KEY"
 WIRE = "openpi"
-# Waits between tries to reach a server again after a fault (about 15 s in all: a restarting server comes back).
-RECONNECT_DELAYS_S = (0.5, 1.0, 2.0, 4.0, 8.0)
-
-
-class ServedModelChangedError(RuntimeError):
-    """The server came back with other metadata: another model is behind the URL, this run's keys don't fit it."""
-
-
-def _jsonable(value: Any) -> Any:
-    """Metadata as JSON (numpy arrays as lists, bytes as their digest), so records and digests can hold it."""
-    if isinstance(value, dict):
-        return {str(k.decode() if isinstance(k, bytes) else k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray | np.generic):
-        return value.tolist()
-    if isinstance(value, bytes):
-        return f"<{len(value)} bytes, sha256 {hashlib.sha256(value).hexdigest()[:16]}>"
-    return value
 
 
 @dataclass
@@ -99,7 +79,7 @@ class RemoteEpisode:
     step: int = 0  # actions handed out
 
 
-class OpenPIPolicy:
+class OpenPIPolicy(RemoteEpisodes):
     """A model behind an openpi websocket policy server (--url ws://HOST:PORT), observations as its --profile."""
 
     name: ClassVar[str] = "openpi"
@@ -127,6 +107,8 @@ class OpenPIPolicy:
                 "e.g. ws://127.0.0.1:8000"
             )
         chosen = resolve_profile(profile) if profile else None  # before connecting: a typo costs no connection
+        if chosen is not None and chosen.wire != WIRE:
+            raise ValueError(f"profile '{chosen.name}' is for --policy {chosen.wire}, not {self.name}")
         self.url = check_url(url)
         self._link_settings = {
             "api_key": api_key if api_key is not None else os.environ.get(API_KEY_ENV) or None,
@@ -134,7 +116,7 @@ class OpenPIPolicy:
             "max_bytes": max_bytes,
         }
         first = WebsocketLink(self.url, **self._link_settings)  # type: ignore[arg-type]
-        metadata = _jsonable(first.connect())
+        metadata = as_json(first.connect())
         extensions = metadata.get("extensions") if isinstance(metadata.get("extensions"), list) else []
         if chosen is not None and chosen.name == NATIVE_PROFILE and EPISODE_EXTENSION not in extensions:
             first.close()
@@ -145,7 +127,10 @@ class OpenPIPolicy:
         native = chosen is None and EPISODE_EXTENSION in extensions
         self.profile: ObservationProfile = chosen or PROFILES[NATIVE_PROFILE if native else DEFAULT_PROFILE]
         self.native = self.profile.name == NATIVE_PROFILE
-        self.cameras = self._served_cameras(metadata) if self.native else tuple(c for _, c in self.profile.cameras)
+        if self.native:
+            self.cameras = self._served_cameras(metadata, first)
+        else:
+            self.cameras = tuple(camera for _, camera in self.profile.cameras)
         self.server = ServerInfo(
             wire=WIRE,
             url=self.url,
@@ -156,39 +141,25 @@ class OpenPIPolicy:
         )
         served = {"wire": WIRE, "profile": self.server.settings, "metadata_digest": self.server.metadata_digest}
         self.identity = PolicyIdentity(self.name, checkpoint, json_digest(served))
-        self._reconnect_delays_s = reconnect_delays_s
-        self._links = [first]  # every connection opened, to close them all
-        self._idle = [first]  # connections no episode holds
+        self._links = LinkPool(
+            first, lambda: WebsocketLink(self.url, **self._link_settings), self.server.metadata_digest, "metadata",
+            reconnect_delays_s,
+        )  # fmt: skip
         self._episode: RemoteEpisode | None = None  # the episode of `reset` / `act`
 
-    def _served_cameras(self, metadata: dict[str, Any]) -> tuple[str, ...]:
+    def _served_cameras(self, metadata: dict[str, Any], link: WebsocketLink) -> tuple[str, ...]:
         cameras = metadata.get("cameras")
         if not isinstance(cameras, list) or not all(camera in PIXEL_KEYS for camera in cameras):
-            self.close_links()
+            link.close()
             raise ReplyError(f"the server at {self.url} names cameras {cameras!r}; LIBERO has {list(PIXEL_KEYS)}")
         return tuple(cameras)
 
-    # -- Policy protocol (one episode) --
-
-    def check_task(self, task: TaskInfo) -> None:
-        """Every task is accepted: the model pursues whatever the prompt says."""
-
-    def reset(self, seed: np.random.SeedSequence, task: TaskInfo) -> None:
-        """A new episode (see `begin_episode`)."""
-        if self._episode is not None:
-            self.end_episode(self._episode)
-            self._episode = None
-        self._episode = self.begin_episode(seed, task)
+    # -- Policy protocol (one episode; reset and act: RemoteEpisodes) --
 
     def needs_frame(self, step: int) -> bool:
         """Whether the next `act` asks the server (its chunk is used up, or the served policy reads the images),
         so that observation needs its images. Answered for the observation the rollout is about to take."""
         return self._episode is None or self.episode_needs_frame(self._episode, step)
-
-    def act(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
-        if self._episode is None:
-            raise RuntimeError("act() before reset()")
-        return self.act_batch([self._episode], [observation], [instruction])[0]
 
     # -- Several episodes at once (bench.lockstep) --
 
@@ -196,18 +167,17 @@ class OpenPIPolicy:
         """A new episode on a free connection. A connection closed by an earlier fault is opened again (retrying
         for a while: a server may be restarting) and must lead to the same model. With tlcbench's extension the
         server starts the episode from `seed`; openpi's plain wire has no reset and carries no seed."""
-        episode = RemoteEpisode(self._idle.pop() if self._idle else self._new_link())
+        episode = RemoteEpisode(self._links.take())
         t0 = time.perf_counter()
         try:
-            if not episode.link.is_open:
-                self._reconnect(episode.link)
+            self._links.reopen(episode.link)
             if self.native:
                 start = {"tlcbench/episode_start": {"seed": seed_to_wire(seed), "task": task_to_wire(task)}}
                 reply = episode.link.ask(start)
                 episode.requests += 1
                 episode.next_frame = self._frame_flag(reply)
         except BaseException:
-            self._idle.append(episode.link)
+            self._links.give_back(episode.link)
             raise
         finally:
             episode.wait_s += time.perf_counter() - t0
@@ -215,8 +185,7 @@ class OpenPIPolicy:
 
     def end_episode(self, episode: RemoteEpisode) -> None:
         """The episode is over: its connection serves the next one."""
-        if episode.link not in self._idle:
-            self._idle.append(episode.link)
+        self._links.give_back(episode.link)
 
     def episode_needs_frame(self, episode: RemoteEpisode, step: int) -> bool:
         return episode.next_frame if self.native else not episode.queue
@@ -299,46 +268,8 @@ class OpenPIPolicy:
             raise ReplyError(f"the server at {self.url} did not say whether the next step needs images")
         return bool(flag)
 
-    # -- Connections --
-
-    def _new_link(self) -> WebsocketLink:
-        link = WebsocketLink(self.url, **self._link_settings)  # type: ignore[arg-type]
-        self._links.append(link)
-        return link
-
-    def _reconnect(self, link: WebsocketLink) -> None:
-        """Open `link` (again), waiting out a server that restarts (`reconnect_delays_s` between tries); it must
-        lead to the model this run evaluates."""
-        metadata = None
-        for delay in self._reconnect_delays_s:
-            try:
-                metadata = link.connect()
-                break
-            except ServerUnreachableError:
-                time.sleep(delay)
-        if metadata is None:
-            metadata = link.connect()  # the last try's failure is the episode's (infrastructure) error
-        digest = json_digest(_jsonable(metadata))
-        if digest != self.server.metadata_digest:
-            link.close()
-            raise ServedModelChangedError(
-                f"the server at {self.url} now sends other metadata (digest {digest}, this run's "
-                f"{self.server.metadata_digest}): another model is behind it"
-            )
-
-    def close_links(self) -> None:
-        for link in self._links:
-            link.close()
-
     def close(self) -> None:
-        self.close_links()
-
-    # -- What the records say of the server --
-
-    def server_time(self, episode: RemoteEpisode | None = None) -> tuple[float, int]:
-        """(seconds spent waiting on the server, requests sent) of `episode` (default: the episode of `reset`)."""
-        episode = episode or self._episode
-        return (episode.wait_s, episode.requests) if episode is not None else (0.0, 0)
+        self._links.close()
 
 
 _SENT = object()  # a request is out, its reply not read yet

@@ -28,12 +28,12 @@ from urllib.parse import urlsplit
 from tlcbench.policies.remote.connection import (
     DEFAULT_OPEN_TIMEOUT_S,
     DEFAULT_REPLY_TIMEOUT_S,
-    MESSAGE_TOO_BIG,
     RemotePolicyError,
     ServerError,
     ServerUnreachableError,
     check_url,
     is_loopback,
+    receive_frame,
 )
 from tlcbench.policies.remote.openpi_wire import DEFAULT_MAX_BYTES, WireError
 from tlcbench.policies.remote.profiles import ObservationProfile, ReplyError
@@ -205,18 +205,7 @@ class VlaEvalLink:
         return reply.payload
 
     def _receive(self, what: str, timeout: float, hello: bool = False) -> Message:
-        from websockets.exceptions import ConnectionClosed
-
-        try:
-            frame = self._connection.recv(timeout=timeout)
-        except TimeoutError:
-            self.close()  # a late reply would be taken for the next request's: the link is done
-            raise RemotePolicyError(f"no reply from {self.url} within {timeout:g} s (waiting for {what})") from None
-        except ConnectionClosed as exc:
-            self.close()
-            if exc.sent is not None and exc.sent.code == MESSAGE_TOO_BIG:  # we closed it: the reply is too large
-                raise ReplyError(f"{what} of {self.url} is over the limit of {self.max_bytes:,} bytes") from None
-            raise RemotePolicyError(f"the server at {self.url} closed the connection ({exc})") from None
+        frame = receive_frame(self, self._connection, what, timeout)
         try:
             if isinstance(frame, str):
                 raise WireError("a text frame, not a binary one")

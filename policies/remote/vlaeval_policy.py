@@ -42,8 +42,8 @@ import numpy as np
 
 from tlcbench.policies.base import PolicyIdentity, ServerInfo, TaskInfo, as_json, json_digest
 from tlcbench.policies.libero_contract import LIBERO_ACTION_DIM
-from tlcbench.policies.remote.connection import DEFAULT_REPLY_TIMEOUT_S, RemotePolicyError, ServerUnreachableError
-from tlcbench.policies.remote.openpi_policy import ServedModelChangedError
+from tlcbench.policies.remote.connection import DEFAULT_REPLY_TIMEOUT_S, RemotePolicyError
+from tlcbench.policies.remote.links import RECONNECT_DELAYS_S, LinkPool, RemoteEpisodes
 from tlcbench.policies.remote.openpi_wire import DEFAULT_MAX_BYTES
 from tlcbench.policies.remote.profiles import (
     ReplyError,
@@ -58,7 +58,6 @@ __all__ = ["DEFAULT_PROFILE", "VlaEvalEpisode", "VlaEvalPolicy"]
 
 WIRE = "vla_eval"
 DEFAULT_PROFILE = "vlaeval_libero"
-RECONNECT_DELAYS_S = (0.5, 1.0, 2.0, 4.0, 8.0)  # about 15 s in all: a restarting server comes back
 
 
 @dataclass(frozen=True)
@@ -79,7 +78,7 @@ class VlaEvalEpisode:
     reply: Any = None  # the request in flight (`_Sent`), then its action or exception until `act_batch` hands it out
 
 
-class VlaEvalPolicy:
+class VlaEvalPolicy(RemoteEpisodes):
     """A model behind a vla-eval model server (--url ws://HOST:PORT), observations as its --profile."""
 
     name: ClassVar[str] = "vla_eval"
@@ -137,31 +136,17 @@ class VlaEvalPolicy:
         )
         served = {"wire": WIRE, "profile": self.server.settings, "metadata_digest": self.server.metadata_digest}
         self.identity = PolicyIdentity(self.name, checkpoint, json_digest(served))
-        self._reconnect_delays_s = reconnect_delays_s
-        self._links = [first]  # every connection opened, to close them all
-        self._idle = [first]  # connections no episode holds
+        self._links = LinkPool(
+            first, lambda: VlaEvalLink(self.url, **self._link_settings), self.server.metadata_digest, "hello",
+            reconnect_delays_s,
+        )  # fmt: skip
         self._episode: VlaEvalEpisode | None = None  # the episode of `reset` (one at a time)
 
     # -- Policy protocol --
 
-    def check_task(self, task: TaskInfo) -> None:
-        """Every task is accepted: the model pursues whatever the task description says."""
-
-    def reset(self, seed: np.random.SeedSequence, task: TaskInfo) -> None:
-        """A new episode (see `begin_episode`); the last one ends first."""
-        if self._episode is not None:
-            self.end_episode(self._episode)
-            self._episode = None
-        self._episode = self.begin_episode(seed, task)
-
     def needs_frame(self, step: int) -> bool:
         """True: every observation goes to the server (it keeps the chunk), so every step carries its images."""
         return True
-
-    def act(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
-        if self._episode is None:
-            raise RuntimeError("act() before reset()")
-        return self.act_batch([self._episode], [observation], [instruction])[0]
 
     # -- Several episodes at once (bench.lockstep): one connection, one vla-eval session each --
 
@@ -169,16 +154,15 @@ class VlaEvalPolicy:
         """A new episode on a free connection: one closed by an earlier fault is opened again (retrying for a
         while: a server may be restarting) and must lead to the same model; the server hears `episode_start`.
         The seed cannot travel: a server that samples draws its own noise."""
-        episode = VlaEvalEpisode(self._idle.pop() if self._idle else self._new_link())
+        episode = VlaEvalEpisode(self._links.take())
         t0 = time.perf_counter()
         try:
-            if not episode.link.is_open:
-                self._reconnect(episode.link)
+            self._links.reopen(episode.link)
             # As vla-eval's LIBERO benchmark: the task's name is its instruction.
             info = {"name": task.instruction, "suite": task.suite, "task_id": task.task_id, "task": task.name}
             episode.link.send(MessageType.EPISODE_START, {"task": info})
         except BaseException:
-            self._idle.append(episode.link)
+            self._links.give_back(episode.link)
             raise
         finally:
             episode.wait_s += time.perf_counter() - t0
@@ -190,8 +174,7 @@ class VlaEvalPolicy:
         if episode.link.is_open:
             with contextlib.suppress(RemotePolicyError):  # a link that broke is opened again by the next episode
                 episode.link.send(MessageType.EPISODE_END, {"steps": episode.steps})
-        if episode.link not in self._idle:
-            self._idle.append(episode.link)
+        self._links.give_back(episode.link)
 
     def episode_needs_frame(self, episode: VlaEvalEpisode, step: int) -> bool:
         return True
@@ -267,44 +250,8 @@ class VlaEvalPolicy:
             action[-1] = -1.0 if action[-1] < 0 else 1.0
         return action
 
-    # -- Connections --
-
-    def _new_link(self) -> VlaEvalLink:
-        link = VlaEvalLink(self.url, **self._link_settings)
-        self._links.append(link)
-        return link
-
-    def _reconnect(self, link: VlaEvalLink) -> None:
-        """Open `link` (again), waiting out a server that restarts (`reconnect_delays_s` between tries); it must
-        lead to the model this run evaluates."""
-        hello = None
-        for delay in self._reconnect_delays_s:
-            try:
-                hello = link.connect()
-                break
-            except ServerUnreachableError:
-                time.sleep(delay)
-        if hello is None:
-            hello = link.connect()  # the last try's failure is the episode's (infrastructure) error
-        digest = json_digest(as_json(hello))
-        if digest != self.server.metadata_digest:
-            link.close()
-            raise ServedModelChangedError(
-                f"the server at {self.url} now sends another hello (digest {digest}, this run's "
-                f"{self.server.metadata_digest}): another model is behind it"
-            )
-
     def close(self) -> None:
         if self._episode is not None:
             self.end_episode(self._episode)
             self._episode = None
-        for link in self._links:
-            link.close()
-
-    # -- What the records say of the server --
-
-    def server_time(self, episode: VlaEvalEpisode | None = None) -> tuple[float, int]:
-        """(seconds spent waiting on the server, observations sent) of `episode` (default: the episode of
-        `reset`)."""
-        episode = episode or self._episode
-        return (episode.wait_s, episode.requests) if episode is not None else (0.0, 0)
+        self._links.close()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -15,3 +16,16 @@ def run_tlcbench(
     *args: str, cwd: Path | None = None, env: dict[str, str] | None = None, timeout: float = 600
 ) -> subprocess.CompletedProcess[str]:
     return subprocess.run([TLCBENCH, *args], cwd=cwd, env=env or ENV, capture_output=True, text=True, timeout=timeout)
+
+
+def stored_records(out: Path) -> list[dict]:
+    """The episode records of a run folder, in the order stored (none if the run wrote nothing)."""
+    path = out / "episodes.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def error_line(done: subprocess.CompletedProcess[str]) -> str:
+    """The one `error: ...` line a refused command printed (asserting it is one)."""
+    errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, done.stderr
+    return errors[0]

@@ -11,7 +11,7 @@ from cli_helpers import run_tlcbench
 from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
-from tlcbench.bench.tools.perf import Comparison, _steady_rate
+from tlcbench.bench.tools.perf import Comparison, steady_rate
 from tlcbench.policies.tiny import TinyEncoders, save_untrained
 
 
@@ -113,6 +113,6 @@ def test_ratios_are_medians_of_per_repeat_ratios_in_the_faster_direction() -> No
 
 def test_steady_rate_leaves_out_each_workers_first_episode() -> None:
     # Two workers: the first two arrivals carry process start and build; four episodes in 20 s after them.
-    assert _steady_rate([30.0, 31.0, 36.0, 41.0, 46.0, 51.0], workers=2) == pytest.approx(4 / 20 * 3600)
+    assert steady_rate([30.0, 31.0, 36.0, 41.0, 46.0, 51.0], workers=2) == pytest.approx(4 / 20 * 3600)
     with pytest.raises(ValueError, match="more than 2 episodes"):
-        _steady_rate([1.0, 2.0], workers=2)
+        steady_rate([1.0, 2.0], workers=2)

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_helpers import ENV, run_tlcbench
+from cli_helpers import ENV, error_line, run_tlcbench, stored_records
 
 from tlcbench.policies.base import TaskInfo
 from tlcbench.policies.libero_contract import synthetic_observation
@@ -195,16 +195,6 @@ def test_unusable_replies_of_the_real_server_say_what_was_wrong(
 # -- tlcbench run --
 
 
-def _records(out: Path) -> list[dict]:
-    return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-
-
-def _error_line(done: subprocess.CompletedProcess[str]) -> str:
-    errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, done.stderr
-    return errors[0]
-
-
 RUN = ["run", "--policy", "openpi", "--suite", "libero_object", "--tasks", "0", "--max-steps", "12"]
 
 
@@ -218,7 +208,7 @@ def test_a_libero_run_through_the_real_server(server: OpenPIServer, openpi_pytho
     env = {**ENV, "TLCBENCH_POLICY_API_KEY": API_KEY}
     done = run_tlcbench(*command, env=env, timeout=300)
     assert done.returncode == 0, done.stderr
-    records = _records(out)
+    records = stored_records(out)
     assert len(records) == 2 and {r["init_state"] for r in records} == {0, 1}
     for record in records:
         assert (record["status"], record["error"], record["steps"]) == ("ok", None, 12)
@@ -252,8 +242,8 @@ def test_a_libero_run_through_the_real_server(server: OpenPIServer, openpi_pytho
         moved = [other.url if part == server.url else part for part in command]
         refused = run_tlcbench(*moved, env=env, timeout=300)
     assert refused.returncode == 2
-    assert "server_metadata_digest" in _error_line(refused) and "holds results of a different run" in refused.stderr
-    assert _records(out) == records
+    assert "server_metadata_digest" in error_line(refused) and "holds results of a different run" in refused.stderr
+    assert stored_records(out) == records
 
 
 @pytest.mark.slow
@@ -267,7 +257,7 @@ def test_a_server_traceback_becomes_an_error_record(server: OpenPIServer, tmp_pa
     finally:
         server.answer(mode="ok")
     assert done.returncode == 0, done.stderr  # an error record is no failure of the command
-    [record] = _records(out)
+    [record] = stored_records(out)
     assert record["status"] == "error" and record["success"] is False
     assert record["error"] == f"policy: ServerError: the server at {server.url} failed: ValueError: " + (
         "test server refuses request 2"
@@ -303,7 +293,7 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path: Path, args: list[str
     done = run_tlcbench("run", "--suite", "libero_object", *[not_up if a == "NOT_UP" else a for a in args],
                         cwd=tmp_path, timeout=120)  # fmt: skip
     assert done.returncode == 2
-    line = _error_line(done)
+    line = error_line(done)
     assert line.startswith(message), line
     if message.startswith("error: no policy"):
         assert f"{not_up} " in line  # names the URL

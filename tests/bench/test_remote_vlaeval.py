@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_helpers import ENV, run_tlcbench
+from cli_helpers import ENV, error_line, run_tlcbench, stored_records
 
 from tlcbench.policies.base import PolicyUnavailableError, TaskInfo
 from tlcbench.policies.libero_contract import synthetic_observation
@@ -233,7 +233,7 @@ def test_a_server_killed_and_restarted_is_reached_again_and_another_model_refuse
         with pytest.raises(PolicyUnavailableError):
             policy.act(observation, TASK.instruction)
         other = _serving(tmp_path / "third", {"send_state": True}, port)  # another HELLO: another model
-        with other, pytest.raises(ServedModelChangedError, match="now sends another hello"):
+        with other, pytest.raises(ServedModelChangedError, match="sent a different hello on reconnecting"):
             policy.reset(np.random.SeedSequence(0), TASK)
     finally:
         policy.close()
@@ -262,16 +262,6 @@ def test_a_server_of_the_other_wire_is_named(server: VlaEvalServer, openpi_pytho
 # -- tlcbench run --
 
 
-def _records(out: Path) -> list[dict]:
-    return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-
-
-def _error_line(done: subprocess.CompletedProcess[str]) -> str:
-    errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, done.stderr
-    return errors[0]
-
-
 RUN = ["run", "--policy", "vla_eval", "--suite", "libero_object", "--tasks", "0", "--max-steps", "11"]
 
 
@@ -290,7 +280,7 @@ def test_a_libero_run_through_the_real_server(server: VlaEvalServer, tmp_path: P
     finally:
         server.answer(mode="ok")
     assert done.returncode == 0, done.stderr  # an error record is no failure of the command
-    records = _records(out)
+    records = stored_records(out)
     assert len(records) == 2 and {r["init_state"] for r in records} == {0, 1}
     [ok] = [r for r in records if r["status"] == "ok"]
     [failed] = [r for r in records if r["status"] == "error"]
@@ -334,13 +324,13 @@ def test_a_libero_run_through_the_real_server(server: VlaEvalServer, tmp_path: P
         moved = [other.url if part == server.url else part for part in command]
         refused = run_tlcbench(*moved, env=ENV, timeout=300)
     assert refused.returncode == 2
-    assert "server_metadata_digest" in _error_line(refused) and "holds results of a different run" in refused.stderr
-    assert _records(out) == records
+    assert "server_metadata_digest" in error_line(refused) and "holds results of a different run" in refused.stderr
+    assert stored_records(out) == records
 
 
 def test_a_server_that_is_not_up_is_one_line_and_writes_nothing(tmp_path: Path) -> None:
     not_up = f"ws://127.0.0.1:{_free_port()}"
     done = run_tlcbench(*RUN, "--url", not_up, cwd=tmp_path, timeout=120)
     assert done.returncode == 2
-    assert _error_line(done).startswith(f"error: no policy server answers at {not_up} ")
+    assert error_line(done).startswith(f"error: no policy server answers at {not_up} ")
     assert list(tmp_path.iterdir()) == []

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from cli_helpers import ENV, TLCBENCH
+from cli_helpers import ENV, TLCBENCH, stored_records
 
 from tlcbench.bench.episodes import RunSpec
 from tlcbench.bench.executors import InProcessExecutor, Worker
@@ -249,6 +249,13 @@ class _Faulty(RandomPolicy):
         return np.full(7, np.nan) if instruction == "nan" and self.steps >= 2 else action
 
 
+def _wait_for(condition: Any, seconds: float = 10.0) -> None:
+    deadline = time.monotonic() + seconds
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.05)
+
+
 @contextlib.contextmanager
 def _in_thread(server: PolicyServer) -> Iterator[str]:
     ready = threading.Event()
@@ -283,11 +290,9 @@ def test_one_sessions_nan_or_exception_ends_only_its_episode_and_a_client_that_l
                 clients["raise"].act_batch([episodes[2]], [observation], ["raise"])
             assert max(server.batches) > 1  # the sessions were served together
             assert clients["ok"].act(observation, "ok").shape == (7,)  # the others go on
-            clients["nan"].close()  # mid-episode
-            deadline = time.monotonic() + 10
-            while server.sessions > 2 and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert server.sessions == 2  # "ok"'s, and the one "raise" reopens at its reset
+            _wait_for(lambda: server.sessions == 2)  # the server ended the session that raised
+            clients["nan"].close()  # mid-episode: its session is freed
+            _wait_for(lambda: server.sessions == 1)
             assert clients["ok"].act(observation, "ok").shape == (7,)
         finally:
             for client in clients.values():
@@ -295,10 +300,6 @@ def test_one_sessions_nan_or_exception_ends_only_its_episode_and_a_client_that_l
 
 
 # -- A server killed during a run --
-
-
-def _records(out: Path) -> list[dict]:
-    return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()] if out.exists() else []
 
 
 @pytest.mark.slow
@@ -313,7 +314,7 @@ def test_a_server_killed_and_restarted_during_a_two_worker_run_loses_and_duplica
                                 "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                env=ENV)  # fmt: skip
         deadline = time.monotonic() + 300
-        while not _records(out) and run.poll() is None and time.monotonic() < deadline:
+        while not stored_records(out) and run.poll() is None and time.monotonic() < deadline:
             time.sleep(0.1)
         assert run.poll() is None, run.communicate()
         os.kill(server.pid, signal.SIGKILL)  # mid-run: the next episodes are in flight
@@ -321,7 +322,7 @@ def test_a_server_killed_and_restarted_during_a_two_worker_run_loses_and_duplica
     with _serving(checkpoint, port=int(port), log=log):
         _, stderr = run.communicate(timeout=300)
     assert run.returncode == 0, stderr
-    records = _records(out)
+    records = stored_records(out)
     assert len(records) == len({r["key"] for r in records}) == 3  # none lost, none twice
     assert sum(r["retries"] for r in records) >= 1  # what was in flight was run again
     # The uninterrupted run: the same episodes with the policy in process.

@@ -139,7 +139,7 @@ def test_a_reconnect_to_another_model_is_refused(server: Server) -> None:
         _episode(policy, 1)
     policy.close()  # as after a fault that closed the link
     server.metadata = {"model": "swapped"}
-    with pytest.raises(ServedModelChangedError, match=r"now sends other metadata .* another model is behind it"):
+    with pytest.raises(ServedModelChangedError, match=r"a different metadata on reconnecting .* another model"):
         policy.reset(np.random.SeedSequence(0), TASK)
     assert not isinstance(ServedModelChangedError("x"), PolicyUnavailableError)  # final: rerunning can't help
 
