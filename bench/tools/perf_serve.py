@@ -35,6 +35,8 @@ from tlcbench.policies.remote.extension import seed_to_wire
 
 __all__ = ["Served", "remote_vs_in_process", "request_overhead", "serve_scaling", "server_load", "serving"]
 
+MAX_WINDOW_S = 300.0  # the longest a server-load measurement runs
+
 
 @dataclass(frozen=True)
 class Served:
@@ -245,7 +247,12 @@ def server_load(name: str, checkpoint: Path, sessions: int, batches: tuple[int, 
             started.wait()
             time.sleep(1.0)  # warm: the first batches allocate
             before, t0 = sum(counts), time.perf_counter()
-            time.sleep(seconds)
+            # At least `seconds`, and at least 16 requests a session (two chunks of 8: a slow network's plans
+            # must be inside the window), at most `MAX_WINDOW_S`.
+            while (elapsed := time.perf_counter() - t0) < MAX_WINDOW_S and (
+                elapsed < seconds or sum(counts) - before < 16 * sessions
+            ):
+                time.sleep(0.2)
             rates[batch] = (sum(counts) - before) / (time.perf_counter() - t0)
             stop.set()
             for thread in threads:
