@@ -150,9 +150,10 @@ class ServedModel:
     def act(self, rows: Sequence[Row]) -> list[np.ndarray | Exception]:
         """Each row's next action, or the exception its own call raised (the others' are unaffected): the rows
         are planned in one batched call where the policy can, each alone after a batched call that raised."""
-        for row in rows:
-            if not row.session.started:
-                raise RequestError("a step before the episode started")
+        if not all(row.session.started for row in rows):  # each such row's own error; the others are acted on
+            acted = iter(self.act([row for row in rows if row.session.started]))
+            early = "a step before the episode started"
+            return [next(acted) if r.session.started else RequestError(early) for r in rows]
         results: list[np.ndarray | Exception]
         if self.shared and len(rows) > 1:
             try:

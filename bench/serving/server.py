@@ -179,6 +179,8 @@ class PolicyServer:
             observation = message.get("observation")
             if not isinstance(observation, dict):
                 raise RequestError("tlcbench/step needs the suite's 'observation' map")
+            if not session.started:  # refused here, before it could share a batch with other sessions
+                raise RequestError("a tlcbench/step before any tlcbench/episode_start")
             if message["tlcbench/step"] != session.step:  # a repeated or lost request would shift every action
                 raise RequestError(f"step {message['tlcbench/step']} sent, the episode is at step {session.step}")
             request = _Request(Row(session, observation, prompt), 1, native=True)

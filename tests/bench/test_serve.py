@@ -33,6 +33,7 @@ from tlcbench.policies.base import TaskInfo
 from tlcbench.policies.baselines import RandomPolicy
 from tlcbench.policies.libero_contract import synthetic_observation
 from tlcbench.policies.remote import OpenPIPolicy, ReplyError, ServerError
+from tlcbench.policies.remote.connection import WebsocketLink
 from tlcbench.policies.remote.extension import seed_to_wire
 from tlcbench.policies.remote.profiles import axis_angle
 from tlcbench.policies.tiny import INSTRUCTIONS, TinyEncoders, save_untrained
@@ -289,6 +290,10 @@ def test_one_sessions_nan_or_exception_ends_only_its_episode_and_a_client_that_l
             with pytest.raises(ServerError, match="RuntimeError: fault on purpose"):
                 clients["raise"].act_batch([episodes[2]], [observation], ["raise"])
             assert max(server.batches) > 1  # the sessions were served together
+            stray = WebsocketLink(url)  # a step without an episode: its own error, refused before any batch
+            stray.connect()
+            with pytest.raises(ServerError, match="a tlcbench/step before any tlcbench/episode_start"):
+                stray.ask({"tlcbench/step": 0, "observation": observation, "prompt": "ok"})
             assert clients["ok"].act(observation, "ok").shape == (7,)  # the others go on
             _wait_for(lambda: server.sessions == 2)  # the server ended the session that raised
             clients["nan"].close()  # mid-episode: its session is freed
