@@ -1,13 +1,15 @@
 """The driver of `tlcbench run`: the run's manifest, and the loop that stores every record as it arrives.
 
-The driver is the only writer of a run folder. It stops cleanly on Ctrl-C or SIGTERM: the episodes in progress are
-abandoned, every finished record is kept, and the same command resumes the run::
+The driver is the only writer of a run folder. It stops cleanly on Ctrl-C or SIGTERM (as a scheduler preempting
+the job sends it to the whole process group): no episode starts after the signal, the episodes in progress may
+finish for `stop_grace` seconds and are then abandoned, every finished record is kept, and the same command
+resumes the run. A full disk stops it the same way, at the last record that could be written::
 
     with ResultStore(out) as store:
         done = store.open(build_manifest(spec, policy.identity, run_id))
         todo = [e for e in episodes if e.key not in done]
-        outcome = drive(store, executor, todo, run_id, on_record=print, max_errors=10)
-        outcome.completed, outcome.errors
+        outcome = drive(store, executor, todo, run_id, on_record=print, max_errors=10, stop_grace=20)
+        outcome.completed, outcome.errors, outcome.exit_code
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ import shlex
 import signal
 import subprocess
 import sys
-from collections.abc import Callable, Iterator, Sequence
+import threading
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from importlib import metadata
@@ -29,13 +32,15 @@ from typing import Any
 
 from tlcbench.bench.episodes import EpisodeSpec, RunSpec
 from tlcbench.bench.executors import Executor
-from tlcbench.bench.store import ResultStore
+from tlcbench.bench.faults import is_infrastructure_error
+from tlcbench.bench.store import ResultStore, StorageFullError
 from tlcbench.bench.videos import MEDIA_KEY
 from tlcbench.policies.base import PolicyIdentity, ServerInfo
-from tlcbench.reports.record_format import STATUS_ERROR
+from tlcbench.reports.record_format import MEDIA_MISSING, STATUS_ERROR
 
 __all__ = [
     "INTERRUPTED_EXIT",
+    "STORAGE_FULL_EXIT",
     "TOO_MANY_ERRORS_EXIT",
     "VERSIONED_PACKAGES",
     "DriveOutcome",
@@ -114,30 +119,35 @@ def build_manifest(
 
 # -- Stopping cleanly --
 
-# 128 + SIGINT: what shells report for Ctrl-C.
-INTERRUPTED_EXIT = 130
+# 128 + the signal, as shells report a process the signal ended: 130 for Ctrl-C (SIGINT), 143 for SIGTERM.
+INTERRUPTED_EXIT = 128 + signal.SIGINT
 # The run stopped itself: more error records than --max-errors (2 is taken by usage errors).
 TOO_MANY_ERRORS_EXIT = 3
+# The run stopped because the run folder's disk (or quota) is full.
+STORAGE_FULL_EXIT = 4
 
 
 class StopSignals:
-    """SIGINT and SIGTERM ask the executor to stop at its next safe point; a second signal exits at once.
+    """SIGINT and SIGTERM ask the run to stop (`on_stop`); a second signal exits at once.
 
     The handler never raises: an exception raised inside LIBERO's reset is swallowed there and the reset retried
     forever. Exiting at once on the second signal is safe because every stored record is fsynced and a torn last
     line is cut off by the next open.
     """
 
-    def __init__(self, on_stop: Callable[[], None]) -> None:
+    def __init__(self, on_stop: Callable[[], None], grace: float = 0.0) -> None:
         self.requested = False
+        self.signum: int | None = None
+        self.grace = grace
         self._on_stop = on_stop
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         if self.requested:
             os.write(2, b"\nstopped at once\n")
-            os._exit(INTERRUPTED_EXIT)
-        self.requested = True
-        os.write(2, b"\nstopping after the current step (again to stop at once) ...\n")
+            os._exit(128 + signum)
+        self.requested, self.signum = True, signum
+        when = f"for up to {self.grace:g} s" if self.grace > 0 else "until the current step ends"
+        os.write(2, f"\nstopping: the episodes in progress may finish {when} (again to stop at once) ...\n".encode())
         self._on_stop()
 
     @contextlib.contextmanager
@@ -160,11 +170,43 @@ class DriveOutcome:
     records: int = 0  # records stored by this invocation
     errors: int = 0  # ... of which status "error"
     interrupted: bool = False  # by SIGINT or SIGTERM
+    signum: int | None = None  # ... which
     too_many_errors: bool = False  # more than `max_errors` error records
+    storage_full: str | None = None  # the run folder's disk was full: what could not be written, and the free space
 
     @property
     def completed(self) -> bool:
-        return not (self.interrupted or self.too_many_errors)
+        return not (self.interrupted or self.too_many_errors or self.storage_full)
+
+    @property
+    def exit_code(self) -> int:
+        """The exit code of `tlcbench run` (docs/scale.md, "Cluster faults")."""
+        if self.storage_full:
+            return STORAGE_FULL_EXIT
+        if self.too_many_errors:
+            return TOO_MANY_ERRORS_EXIT
+        if self.interrupted:
+            return 128 + (self.signum or signal.SIGINT)
+        return 0
+
+
+class _Drained:
+    """The episodes to run, until `close()`: from then on none is handed out (the executor finishes its own)."""
+
+    def __init__(self, episodes: Iterable[EpisodeSpec]) -> None:
+        self._episodes = iter(episodes)
+        self.closed = False
+
+    def __iter__(self) -> _Drained:
+        return self
+
+    def __next__(self) -> EpisodeSpec:
+        if self.closed:
+            raise StopIteration
+        return next(self._episodes)
+
+    def close(self) -> None:
+        self.closed = True
 
 
 def drive(
@@ -174,36 +216,81 @@ def drive(
     run_id: str,
     on_record: Callable[[dict[str, Any]], None] = lambda record: None,
     max_errors: int | None = None,
+    stop_grace: float = 0.0,
 ) -> DriveOutcome:
-    """Run `episodes`, append each record as it arrives, until all ran, a signal, or more than `max_errors` errors.
+    """Run `episodes`, append each record as it arrives, until all ran, a signal, more than `max_errors` errors, or a
+    full disk.
 
+    On a signal no episode starts; those in progress may finish for `stop_grace` seconds, then the executor stops.
+    An infrastructure error that arrives after the signal is not stored: the signal reached the whole process group,
+    workers and Ray's processes too, so the episode died with the stop, and a resume runs it again.
     Errors are counted over this invocation only, so that a resumed run gets the same allowance.
     """
     outcome = DriveOutcome()
-    stop = StopSignals(on_stop=executor.request_stop)
+    pending = _Drained(episodes)
+    timers: list[threading.Timer] = []
+
+    def on_stop() -> None:
+        pending.close()
+        drain = getattr(executor, "request_drain", None)  # also episodes already queued to a worker
+        if drain is not None:
+            drain()
+        if stop_grace <= 0:
+            executor.request_stop()
+            return
+        timer = threading.Timer(stop_grace, executor.request_stop)  # request_stop only sets a flag
+        timer.daemon = True
+        timer.start()
+        timers.append(timer)
+
+    stop = StopSignals(on_stop=on_stop, grace=stop_grace)
     with stop.installed():
-        records = executor.run(episodes)
+        records = executor.run(pending)
         try:
             for record in records:
+                if stop.requested and is_infrastructure_error(record):
+                    continue
                 record["run_id"] = run_id
-                media = record.pop(MEDIA_KEY, None)
-                if media:  # before the record: a stored episode never lacks the video it was filmed with
-                    store.save_media(record["key"], media)
-                store.append(record)
-                on_record(record)
-                outcome.records += 1
-                outcome.errors += record["status"] == STATUS_ERROR
+                stored, outcome.storage_full = _store(store, record)
+                if stored:
+                    on_record(record)
+                    outcome.records += 1
+                    outcome.errors += record["status"] == STATUS_ERROR
+                if outcome.storage_full:
+                    executor.request_stop()  # the episodes in flight are abandoned: a resume after freeing space
+                    break
                 if max_errors is not None and outcome.errors > max_errors:
                     outcome.too_many_errors = True  # the episodes in flight are abandoned: a resume runs them
                     executor.request_stop()
                     break
         finally:
+            for timer in timers:
+                timer.cancel()
             close = getattr(records, "close", None)  # a generator: ends a process pool now, not at collection
             if close is not None:
                 close()
             executor.close()
-    outcome.interrupted = stop.requested
+    outcome.interrupted, outcome.signum = stop.requested, stop.signum
     return outcome
+
+
+def _store(store: ResultStore, record: dict[str, Any]) -> tuple[bool, str | None]:
+    """Store one record and its media: whether the record was stored, and what a full disk refused (None: nothing).
+
+    Media that do not fit leave no file and the record says so (`media_missing`); the run stops either way.
+    """
+    media = record.pop(MEDIA_KEY, None)
+    full: str | None = None
+    if media:  # before the record: a stored episode never lacks the video it was filmed with, unless it says so
+        try:
+            store.save_media(record["key"], media)
+        except StorageFullError as exc:
+            full = record[MEDIA_MISSING] = str(exc)
+    try:
+        store.append(record)
+    except StorageFullError as exc:
+        return False, str(exc)
+    return True, full
 
 
 def resume_command(argv: Sequence[str] | None = None) -> str:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
+import gc
 import multiprocessing
 import multiprocessing.util
 import os
@@ -30,7 +31,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from tlcbench.bench.episodes import EpisodeSpec
-from tlcbench.bench.faults import POLICY_ERROR_PREFIX, TIMEOUT_PREFIX
+from tlcbench.bench.faults import OUT_OF_MEMORY_PREFIX, POLICY_ERROR_PREFIX, TIMEOUT_PREFIX, is_out_of_memory
 from tlcbench.bench.lockstep import run_lockstep
 from tlcbench.bench.registry import POLICIES, SUITES
 from tlcbench.bench.rollout import EpisodeInterrupted, error_record, run_episode
@@ -75,8 +76,8 @@ class _PolicyGuard:
             return method(*args)
         except PolicyUnavailableError:
             raise  # its server or link failed: an infrastructure error (retried), not the policy's own fault
-        except Exception:
-            self.raised = True
+        except Exception as exc:
+            self.raised = not is_out_of_memory(exc)  # memory is the machine's limit as much as the policy's
             raise
 
     def reset(self, seed: Any, task: Any) -> None:
@@ -162,7 +163,10 @@ class Worker:
     def _filed(self, slot: int, record: dict[str, Any], policy_failed: bool) -> dict[str, Any]:
         """The record as it is stored: a policy's failure marked so (never retried); a failed env dropped."""
         if record["status"] == STATUS_ERROR:
-            if policy_failed or record["error"] == "non-finite action":
+            if record["error"].startswith(OUT_OF_MEMORY_PREFIX):
+                self.drop_env()  # free what this worker can before the retry
+                gc.collect()
+            elif policy_failed or record["error"] == "non-finite action":
                 record["error"] = POLICY_ERROR_PREFIX + record["error"]  # see bench.faults: never retried
             self.drop_env(slot)  # an env that raised mid-episode may be left half-stepped: never reuse it
         return record
@@ -235,6 +239,9 @@ class Executor(Protocol):
     def close(self) -> None: ...
 
 
+# An executor may also have `request_drain()`: start no more episodes, let those in progress finish (a flag too).
+
+
 # -- In this process --
 
 
@@ -296,6 +303,7 @@ STOP_POLL_S = 0.5
 # State of a pool worker process (one Worker per process, built on its first episode).
 _process_setup: WorkerSetup | None = None
 _process_threads = 1
+_process_draining: Any = None  # a multiprocessing Event: set, a chunk not started yet is handed back unrun
 _process_worker: Worker | None = None
 
 
@@ -307,13 +315,18 @@ def _exit_with_parent(parent_pid: int) -> None:
             os._exit(1)
 
 
-def _init_process(setup: WorkerSetup, parent_pid: int, threads: int) -> None:
-    global _process_setup, _process_threads
+def _init_process(setup: WorkerSetup, parent_pid: int, threads: int, draining: Any = None) -> None:
+    global _process_setup, _process_threads, _process_draining
     os.environ.setdefault("MUJOCO_GL", "egl")  # before robosuite is imported; an explicit choice is kept
     # Mesa's CPU renderer starts one thread per core in every process: workers sharing the cores take their share.
     os.environ.setdefault("LP_NUM_THREADS", str(threads))
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the driver alone handles it
-    _process_setup, _process_threads = setup, threads
+    # Ctrl-C and a scheduler's SIGTERM reach the whole process group: a session of its own keeps the worker out of
+    # it, so that the driver alone decides what stops, and when (its episodes may finish in the grace period). A
+    # driver that dies without stopping it is noticed by _exit_with_parent.
+    with contextlib.suppress(OSError):  # already a group leader: a test may run the initializer in its process
+        os.setsid()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _process_setup, _process_threads, _process_draining = setup, threads, draining
     threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
 
 
@@ -323,9 +336,12 @@ def _close_process_worker() -> None:
             _process_worker.close()
 
 
-def _run_in_process(specs: list[EpisodeSpec], episode_timeout: float | None = None) -> list[dict[str, Any]]:
-    """The records of a chunk of episodes: one (`run`), or `envs_per_worker` in lockstep (`run_many`)."""
+def _run_in_process(specs: list[EpisodeSpec], episode_timeout: float | None = None) -> list[dict[str, Any]] | None:
+    """The records of a chunk of episodes: one (`run`), or `envs_per_worker` in lockstep (`run_many`); None for a
+    chunk that the pool's drain found not started (it was queued when the run was asked to stop)."""
     global _process_worker
+    if _process_draining is not None and _process_draining.is_set():
+        return None
     if _process_worker is None:
         assert _process_setup is not None, "pool worker used without its initializer"
         # Built here rather than in the initializer: a failure becomes this episode's error, not a broken pool.
@@ -365,6 +381,24 @@ class EpisodeChunks:
         return chunk
 
 
+def _death_cause(pool: cf.ProcessPoolExecutor) -> str:
+    """How the pool's dead workers ended, e.g. " (killed by SIGKILL: ...)", for the error records."""
+    causes = []
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        if process.is_alive():  # also reaps a dead one, so that its exit code is known
+            continue
+        code = process.exitcode
+        if code is None or code in (0, -signal.SIGTERM):  # SIGTERM: the pool ending the others once one died
+            continue
+        if code < 0:
+            name = signal.Signals(-code).name if -code in signal.valid_signals() else f"signal {-code}"
+            why = ": the kernel's out-of-memory killer, or a kill" if -code == signal.SIGKILL else ""
+            causes.append(f"killed by {name}{why}")
+        else:
+            causes.append(f"exit code {code}")
+    return f" ({'; '.join(sorted(set(causes)))})" if causes else ""
+
+
 class ProcessPoolExecutor:
     """Runs episodes in `workers` spawned processes, each with its own policy and env; yields in finishing order.
 
@@ -386,18 +420,29 @@ class ProcessPoolExecutor:
         self.episode_timeout = episode_timeout
         self.max_in_flight = workers if episode_timeout is not None else 2 * workers
         self._stopping = False
+        self._context = multiprocessing.get_context("spawn")  # never fork: the driver may hold a GL context
+        self._draining = self._context.Event()
+        self._drain_requested = False
 
     def request_stop(self) -> None:
         self._stopping = True  # for good: a stopped executor runs nothing more
+
+    def request_drain(self) -> None:
+        """Start no more episodes: those in progress finish; those queued to a worker come back unrun.
+
+        Safe in the driver's signal handler: the event's lock is never taken by this process's main thread before a
+        drain (only the workers read it), so the handler cannot wait on a lock its own thread holds.
+        """
+        self._drain_requested = True
+        self._draining.set()  # at once: a worker finishing its episode must not start the next one queued to it
 
     def _start_pool(self) -> cf.ProcessPoolExecutor:
         threads = max(1, (os.cpu_count() or 1) // self.workers)
         return cf.ProcessPoolExecutor(
             max_workers=self.workers,
-            # Never fork: the driver may hold a GL context or torch threads.
-            mp_context=multiprocessing.get_context("spawn"),
+            mp_context=self._context,
             initializer=_init_process,
-            initargs=(self.setup, os.getpid(), threads),
+            initargs=(self.setup, os.getpid(), threads, self._draining),
         )
 
     @staticmethod
@@ -429,6 +474,7 @@ class ProcessPoolExecutor:
                 broken: list[dict[str, Any]] = []
                 while (
                     len(in_flight) < self.max_in_flight
+                    and not self._drain_requested
                     and (chunk := abandoned.pop(0) if abandoned else next(pending, None)) is not None
                 ):
                     try:
@@ -447,7 +493,7 @@ class ProcessPoolExecutor:
                         chunk = in_flight.pop(future)
                         started.pop(future, None)
                         try:
-                            records = future.result()
+                            records = future.result() or []  # None: queued when the drain began, never run
                         except BrokenProcessPool as exc:
                             broken.extend(error_record(spec, exc) for spec in chunk)
                             continue
@@ -456,11 +502,9 @@ class ProcessPoolExecutor:
                         yield from records
                 if broken:
                     # Every future of a broken pool fails: all episodes in flight are lost with it.
-                    lost = [
-                        error_record(spec, "BrokenProcessPool: a worker process died")
-                        for chunk in in_flight.values()
-                        for spec in chunk
-                    ]
+                    cause = f"BrokenProcessPool: a worker process died{_death_cause(pool)}"
+                    broken = [{**record, "error": cause} for record in broken]
+                    lost = [error_record(spec, cause) for chunk in in_flight.values() for spec in chunk]
                     in_flight.clear()
                     self._stop_pool(pool, graceful=False)
                     yield from broken + lost

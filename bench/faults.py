@@ -3,7 +3,8 @@
 An episode's record has status "error" when it could not run to an outcome. Two kinds are told apart:
 
 - infrastructure errors: the worker process or Ray actor died (segfault, OOM kill), the episode ran over
-  `--episode-timeout`, the env raised (building it, reset, step, a simulator instability). They say nothing
+  `--episode-timeout`, the env raised (building it, reset, step, a simulator instability), memory ran out (a
+  MemoryError or a CUDA out-of-memory error, in the policy too: `out of memory: `). They say nothing certain
   about the policy, so the episode is run again, at most `retries` times.
 - policy errors: the policy raised, or returned a NaN/inf action. Every episode reseeds the policy from its
   spec, so running it again reproduces the same fault: it is recorded once and never retried. The worker
@@ -24,10 +25,24 @@ from typing import Any
 from tlcbench.bench.episodes import EpisodeSpec
 from tlcbench.reports.record_format import STATUS_ERROR
 
-__all__ = ["POLICY_ERROR_PREFIX", "TIMEOUT_PREFIX", "EpisodeQueue", "RetryingExecutor", "is_infrastructure_error"]
+__all__ = [
+    "OUT_OF_MEMORY_PREFIX",
+    "POLICY_ERROR_PREFIX",
+    "TIMEOUT_PREFIX",
+    "EpisodeQueue",
+    "RetryingExecutor",
+    "is_infrastructure_error",
+    "is_out_of_memory",
+]
 
 POLICY_ERROR_PREFIX = "policy: "
 TIMEOUT_PREFIX = "timeout: "
+OUT_OF_MEMORY_PREFIX = "out of memory: "
+
+
+def is_out_of_memory(exc: BaseException) -> bool:
+    """An allocation that failed: Python's and numpy's MemoryError, torch's (CUDA) OutOfMemoryError."""
+    return isinstance(exc, MemoryError) or type(exc).__name__ == "OutOfMemoryError"
 
 
 def is_infrastructure_error(record: dict[str, Any]) -> bool:
@@ -67,6 +82,7 @@ class RetryingExecutor:
             raise ValueError(f"retries must be non-negative, got {retries}")
         self.inner = inner
         self.retries = retries
+        self._draining = False
 
     def run(self, episodes: Iterable[EpisodeSpec]) -> Iterator[dict[str, Any]]:
         queue = EpisodeQueue(episodes)
@@ -76,7 +92,8 @@ class RetryingExecutor:
             for record in records:
                 key = record["key"]
                 done = attempts.get(key, 0)
-                if is_infrastructure_error(record) and done < self.retries and key in queue.handed_out:
+                retry = done < self.retries and not self._draining
+                if is_infrastructure_error(record) and retry and key in queue.handed_out:
                     attempts[key] = done + 1
                     queue.put_back(queue.handed_out[key])  # the failed attempt is never stored
                     continue
@@ -89,6 +106,13 @@ class RetryingExecutor:
 
     def request_stop(self) -> None:
         self.inner.request_stop()
+
+    def request_drain(self) -> None:
+        """Start no more episodes, retries included (an error then is stored or dropped by the driver)."""
+        self._draining = True
+        drain = getattr(self.inner, "request_drain", None)
+        if drain is not None:
+            drain()
 
     def close(self) -> None:
         self.inner.close()

@@ -30,6 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from tlcbench.bench.episodes import EpisodeSpec
+from tlcbench.bench.faults import OUT_OF_MEMORY_PREFIX, is_out_of_memory
 from tlcbench.bench.videos import MEDIA_KEY, EpisodeFilm
 from tlcbench.policies.base import Policy, ServerInfo, TaskInfo
 from tlcbench.reports.record_format import STATUS_ERROR, STATUS_OK
@@ -210,6 +211,8 @@ class EpisodeRun:
     def fail(self, exc: BaseException) -> None:
         """End the episode as an error (a harness failure, never counted as a policy failure)."""
         error = str(exc) if isinstance(exc, NonFiniteActionError) else _describe(exc)
+        if is_out_of_memory(exc):  # the machine's limit as much as the policy's: infrastructure (retried)
+            error = OUT_OF_MEMORY_PREFIX + error
         self.record.update(status=STATUS_ERROR, error=error)
         self.done = True
 

@@ -16,13 +16,26 @@ Guarantees:
   line, which the next ``open`` cuts off (``repaired_bytes``); corruption anywhere else is an error, never
   silently dropped.
 - a key is stored at most once.
+- one writer per folder: ``.tlcbench.lock`` is held (``flock``, on the folder's file, whatever path reached it)
+  from before the manifest is read until ``close``; a second run is refused naming the first (pid, host, start).
+  The kernel releases the lock of a killed process, so a stale lock never blocks a resume.
+- a write that fails for lack of space (ENOSPC, EDQUOT) is undone to the last whole line and raised as
+  ``StorageFullError``, which names the folder and its free space.
+- a damaged line in the middle is refused with its line number; ``salvage_log`` (`tlcbench salvage`) moves such
+  lines aside so that a resume re-runs their episodes.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
+import platform
+import shlex
+import shutil
+from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO, Self
@@ -34,10 +47,58 @@ try:  # POSIX only; without it we simply do not guard against a second concurren
 except ImportError:  # pragma: no cover - Windows
     fcntl = None  # type: ignore[assignment]
 
-__all__ = ["EPISODES_FILE", "MANIFEST_FILE", "ResultStore", "SpecMismatchError", "check_writable"]
+__all__ = [
+    "DAMAGED_FILE",
+    "EPISODES_FILE",
+    "LOCK_FILE",
+    "MANIFEST_FILE",
+    "FolderBusyError",
+    "ResultStore",
+    "Salvage",
+    "SpecMismatchError",
+    "StorageFullError",
+    "check_writable",
+    "salvage_log",
+]
 
 # Both statuses mean the episode ran to an end; retrying errors is the driver's decision, not the store's.
 FINISHED_STATUSES = frozenset(STATUSES)
+LOCK_FILE = ".tlcbench.lock"
+# Where `salvage` moves the lines it could not read: kept, never deleted, for whoever wants to look.
+DAMAGED_FILE = "episodes.damaged.jsonl"
+# Out of space on the device, or out of the user's quota on it: the same remedy.
+NO_SPACE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+class FolderBusyError(RuntimeError):
+    """Another process holds the run folder's lock (it is running, or resuming, a run there)."""
+
+
+class StorageFullError(OSError):
+    """A write to the run folder failed for lack of space; the folder was left at its last whole record."""
+
+    def __init__(self, path: Path, cause: OSError) -> None:
+        self.path = path
+        folder = path.parent
+        try:
+            free = f"{_size(shutil.disk_usage(folder).free)} free on its disk"
+        except OSError:
+            free = "free space unknown"
+        reason = os.strerror(cause.errno or 0)
+        super().__init__(f"no space left writing {path} ({reason}; {free})")
+        self.errno = cause.errno
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024  # type: ignore[assignment]
+    raise AssertionError("unreachable")
+
+
+def _no_space(exc: OSError) -> bool:
+    return exc.errno in NO_SPACE_ERRNOS
 
 
 class SpecMismatchError(Exception):
@@ -78,6 +139,33 @@ def spec_differences(old: Any, new: Any) -> list[str]:
     return differences
 
 
+def hold_folder(out: Path) -> Any:
+    """The open lock file of the run folder `out`, held until it is closed; FolderBusyError naming the holder."""
+    lock = open(out / LOCK_FILE, "a+", encoding="utf-8")  # noqa: SIM115 - held until the caller closes it
+    if fcntl is not None:
+        try:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.seek(0)
+            holder = lock.read().strip()
+            lock.close()
+            raise FolderBusyError(
+                f"{out} is in use by another tlcbench run ({holder or 'holder unknown'}); "
+                "wait for it to end, or use another --out"
+            ) from None
+    return lock
+
+
+def _note_holder(lock: Any) -> None:
+    """Who holds the lock, for the message of a run refused meanwhile (a stale text is harmless: the lock is the
+    truth). Written once the open succeeded, so that a refused open changes no file."""
+    lock.seek(0)
+    lock.truncate()
+    since = datetime.now(UTC).isoformat(timespec="seconds")
+    lock.write(f"pid {os.getpid()} on {platform.node()} since {since}\n")
+    lock.flush()
+
+
 def _fsync_dir(folder: Path) -> None:
     # Makes a rename or a new file durable; not every platform lets a folder be opened, hence the suppress.
     with contextlib.suppress(OSError):
@@ -89,7 +177,7 @@ def _fsync_dir(folder: Path) -> None:
 
 
 def _write_atomically(path: Path, data: bytes) -> None:
-    """Readers see either no file or the whole file, never a half-written one."""
+    """Readers see either no file or the whole file, never a half-written one (StorageFullError when out of space)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as f:
@@ -97,6 +185,10 @@ def _write_atomically(path: Path, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        if _no_space(exc):
+            raise StorageFullError(path, exc) from exc
+        raise
     finally:
         tmp.unlink(missing_ok=True)
     _fsync_dir(path.parent)
@@ -113,6 +205,7 @@ class ResultStore:
         # Bytes of a torn last line cut off by the last open(); 0 when the file was intact.
         self.repaired_bytes = 0
         self._file: BinaryIO | None = None
+        self._lock_file: Any = None
         self._finished: set[str] = set()
         self._present: set[str] = set()
 
@@ -130,24 +223,38 @@ class ResultStore:
         if "spec" not in manifest:
             raise ValueError("manifest needs a 'spec' field (the run's identity)")
         spec = _normalize(manifest["spec"])
-        if self.manifest_path.exists():
-            stored = self._load_manifest()
-            if stored.get("spec") != spec:
-                raise SpecMismatchError(self.out, spec_differences(stored.get("spec"), spec))
-            self.manifest = stored
-        else:
-            if self.episodes_path.exists():
-                # Records of unknown provenance: resuming on top of them could mix two experiments.
-                raise ValueError(
-                    f"{self.episodes_path} exists but {self.manifest_path} does not; "
-                    "restore the manifest or use another --out"
-                )
-            self.out.mkdir(parents=True, exist_ok=True)
-            self.manifest = _normalize(manifest)
-            _write_atomically(self.manifest_path, json.dumps(self.manifest, indent=2, sort_keys=True).encode() + b"\n")
-
-        self._lock_and_load()
+        fresh = not self.out.exists()
+        self.out.mkdir(parents=True, exist_ok=True)
+        try:
+            self._lock()  # before the manifest is read: two runs starting together must not both write it
+            if self.manifest_path.exists():
+                stored = self._load_manifest()
+                if stored.get("spec") != spec:
+                    raise SpecMismatchError(self.out, spec_differences(stored.get("spec"), spec))
+                self.manifest = stored
+            else:
+                if self.episodes_path.exists():
+                    # Records of unknown provenance: resuming on top of them could mix two experiments.
+                    raise ValueError(
+                        f"{self.episodes_path} exists but {self.manifest_path} does not; "
+                        "restore the manifest or use another --out"
+                    )
+                self.manifest = _normalize(manifest)
+                text = json.dumps(self.manifest, indent=2, sort_keys=True).encode() + b"\n"
+                _write_atomically(self.manifest_path, text)
+            self._load()
+            _note_holder(self._lock_file)
+        except BaseException:
+            self.close()
+            if fresh:  # refused before anything was stored: leave no folder behind
+                with contextlib.suppress(OSError):
+                    (self.out / LOCK_FILE).unlink()
+                    self.out.rmdir()
+            raise
         return set(self._finished)
+
+    def _lock(self) -> None:
+        self._lock_file = hold_folder(self.out)
 
     def _load_manifest(self) -> dict[str, Any]:
         try:
@@ -158,14 +265,9 @@ class ResultStore:
             raise ValueError(f"{self.manifest_path} does not hold a JSON object")
         return stored
 
-    def _lock_and_load(self) -> None:
+    def _load(self) -> None:
         f = open(self.episodes_path, "a+b", buffering=0)  # noqa: SIM115 - held until close()
         try:
-            if fcntl is not None:
-                try:
-                    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except BlockingIOError:
-                    raise RuntimeError(f"another process is writing to {self.episodes_path}") from None
             f.seek(0)
             data = f.read()
             complete_end = data.rfind(b"\n") + 1
@@ -192,12 +294,19 @@ class ResultStore:
             try:
                 record = json.loads(line)
             except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                raise ValueError(f"{self.episodes_path}, line {line_no}: corrupt record ({exc})") from exc
+                raise ValueError(f"{self._at(line_no)}: corrupt record ({exc}){self._salvage_hint}") from exc
             if not isinstance(record, dict) or not isinstance(record.get("key"), str):
-                raise ValueError(f"{self.episodes_path}, line {line_no}: not an episode record (no 'key')")
+                raise ValueError(f"{self._at(line_no)}: not an episode record (no 'key'){self._salvage_hint}")
             self._present.add(record["key"])
             if record.get("status") in FINISHED_STATUSES:
                 self._finished.add(record["key"])
+
+    def _at(self, line_no: int) -> str:
+        return f"{self.episodes_path}, line {line_no}"
+
+    @property
+    def _salvage_hint(self) -> str:
+        return f"; keep the readable records with: tlcbench salvage {shlex.quote(str(self.out))}"
 
     # -- Writing --
 
@@ -212,10 +321,21 @@ class ResultStore:
             raise ValueError(f"episode {key} is already stored in {self.episodes_path}")
         # Serialize first: a record that is not JSON-able must fail before a byte reaches the file.
         line = (json.dumps(record, sort_keys=True, separators=(",", ":")) + "\n").encode()
+        fd = self._file.fileno()
+        end = os.lseek(fd, 0, os.SEEK_END)
         view = memoryview(line)
-        while view:  # one write in practice; the loop only covers a short write
-            view = view[os.write(self._file.fileno(), view) :]
-        os.fsync(self._file.fileno())
+        try:
+            while view:  # one write in practice; the loop only covers a short write
+                view = view[os.write(fd, view) :]
+            os.fsync(fd)
+        except OSError as exc:
+            # A short write then ENOSPC leaves part of a line: cut it off, or the next record would follow it.
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, end)
+                os.fsync(fd)
+            if _no_space(exc):
+                raise StorageFullError(self.episodes_path, exc) from exc
+            raise
         self._present.add(key)
         if record.get("status") in FINISHED_STATUSES:
             self._finished.add(key)
@@ -224,13 +344,16 @@ class ResultStore:
         """Store an episode's video and first frame (`bench.videos`) where the reports look for them."""
         from tlcbench.reports.record_format import frame_path, video_path
 
-        for path, data in (
-            (video_path(self.out, key), media.get("video")),
-            (frame_path(self.out, key), media.get("first_frame")),
-        ):
-            if data:
-                path.parent.mkdir(exist_ok=True)
-                _write_atomically(path, data)
+        files = [(video_path(self.out, key), media.get("video")), (frame_path(self.out, key), media.get("first_frame"))]
+        try:
+            for path, data in files:
+                if data:
+                    path.parent.mkdir(exist_ok=True)
+                    _write_atomically(path, data)
+        except OSError:
+            for path, _ in files:  # all of an episode's media or none, so that its record can say "missing"
+                path.unlink(missing_ok=True)
+            raise
 
     @property
     def finished_keys(self) -> frozenset[str]:
@@ -240,10 +363,13 @@ class ResultStore:
     # -- Closing --
 
     def close(self) -> None:
-        """Release the file (and its lock); safe to call twice."""
+        """Release the file and the folder's lock; safe to call twice."""
         if self._file is not None:
             self._file.close()
             self._file = None
+        if self._lock_file is not None:
+            self._lock_file.close()  # the file stays: removing it would race with the next run's lock
+            self._lock_file = None
 
     def __enter__(self) -> Self:
         return self
@@ -275,3 +401,67 @@ def check_writable(out: Path) -> None:
     episodes = out / EPISODES_FILE
     if target == out and episodes.exists() and not os.access(episodes, os.W_OK):
         raise PermissionError(f"cannot write results to {out}: {episodes} is not writable")
+
+
+# -- Salvage --
+
+
+@dataclass(frozen=True)
+class Salvage:
+    """What `salvage` did to a run folder's log."""
+
+    kept: int  # records left in the log
+    moved: tuple[int, ...]  # line numbers (1-based, as `sed -n Np` counts) moved to DAMAGED_FILE
+    command: str | None  # the command that resumes the run (from its manifest), if known
+
+
+def salvage_log(out: Path) -> Salvage:
+    """Keep the readable records of `out`'s log and move every other line to `DAMAGED_FILE`, so that a resume
+    re-runs the episodes they were; refused while a run holds the folder.
+
+    A line is moved when it is not JSON, not an episode record, a second record of a key already kept, or torn
+    (no newline at the end). The moved lines are appended to `DAMAGED_FILE` (durably) before the log is
+    replaced (atomically), so no line is ever lost in between.
+    """
+    out = Path(out)
+    episodes = out / EPISODES_FILE
+    if not episodes.is_file():
+        raise FileNotFoundError(f"{out} holds no {EPISODES_FILE}: nothing to salvage")
+    lock = hold_folder(out)
+    try:
+        _note_holder(lock)
+        kept: list[bytes] = []
+        moved: list[tuple[int, bytes]] = []
+        keys: set[str] = set()
+        for line_no, line in enumerate(episodes.read_bytes().splitlines(keepends=True), start=1):
+            if not line.strip():
+                continue
+            key = _record_key(line) if line.endswith(b"\n") else None
+            if key is None or key in keys:
+                moved.append((line_no, line if line.endswith(b"\n") else line + b"\n"))
+                continue
+            keys.add(key)
+            kept.append(line)
+        if moved:
+            with open(out / DAMAGED_FILE, "ab") as f:
+                f.write(b"".join(line for _, line in moved))
+                f.flush()
+                os.fsync(f.fileno())
+            _write_atomically(episodes, b"".join(kept))
+    finally:
+        lock.close()
+    command = None
+    with contextlib.suppress(OSError, ValueError, TypeError):
+        argv = json.loads((out / MANIFEST_FILE).read_text(encoding="utf-8"))["command"]
+        command = shlex.join(["tlcbench", *argv]) if argv else None
+    return Salvage(kept=len(kept), moved=tuple(n for n, _ in moved), command=command)
+
+
+def _record_key(line: bytes) -> str | None:
+    """The key of an episode record, or None for a line that is not one."""
+    try:
+        record = json.loads(line)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    key = record.get("key") if isinstance(record, dict) else None
+    return key if isinstance(key, str) else None

@@ -7,6 +7,8 @@ read it; both take every name from here, so the format is defined once::
     <run>/episodes.jsonl        EPISODES_FILE: one record per line, RECORD_FIELDS at least
     <run>/frames/<key>.png      frame_path: the episode's first frame as the policy saw it (when filmed)
     <run>/videos/<key>.mp4      video_path: the episode's video (when filmed)
+    <run>/.tlcbench.lock        held by the one run writing the folder (bench.store)
+    <run>/episodes.damaged.jsonl  lines `tlcbench salvage` moved out of a damaged log (only after one)
 
 A record's status is STATUS_OK (it ran to an outcome: success or failure) or STATUS_ERROR (the harness failed:
 no outcome). Every table counts episodes with `Tally`: errors apart, never as failures, and anything but "ok"
@@ -30,6 +32,7 @@ __all__ = [
     "EPISODES_FILE",
     "FRAMES_DIR",
     "MANIFEST_FILE",
+    "MEDIA_MISSING",
     "RECORD_FIELDS",
     "STATUSES",
     "STATUS_ERROR",
@@ -74,6 +77,10 @@ RECORD_FIELDS = (
     "sim_s",
     "policy_s",
 )
+
+# An optional field: why a filmed episode has no video or first frame on disk (e.g. the disk was full); a report
+# links only files that exist, and every media file is written whole or not at all.
+MEDIA_MISSING = "media_missing"
 
 # Fields that differ between two runs of the same episode (which invocation, how long it took): all others are equal.
 TIMING_FIELDS = ("run_id", "wall_s", "sim_s", "policy_s")

@@ -28,10 +28,10 @@ LONGEST_FIRST = (
     "test_ray_executor.py",  # 169
     "test_serve.py",  # ~140: a server killed during a 2-worker run (75), served LIBERO episodes (28)
     "test_perf.py",  # 144
-    "test_faults.py",  # 88
+    "test_faults.py",  # ~110: + memory exhausted twice, two runs on one folder; the hung worker's timeout 40 -> 15 s
+    "test_durability.py",  # ~110: + preempted (SIGTERM then SIGKILL), a full disk (tmpfs), a damaged log salvaged
     "test_lerobot_parity.py",  # 81
     "test_cli.py",  # 61
-    "test_durability.py",  # 47
     "test_remote_openpi.py",  # ~40
     "test_remote_vlaeval.py",  # ~30-35: one LIBERO run of 2 episodes in lockstep (22-24), its resume, a refused one
 )

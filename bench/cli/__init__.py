@@ -8,6 +8,7 @@
     gallery.py    tlcbench gallery
     perf.py       tlcbench perf
     check.py      tlcbench check
+    salvage.py    tlcbench salvage RUN (a run folder whose log was damaged in the middle)
     serve.py      tlcbench serve (a policy behind openpi's websocket wire: bench/serving/)
     options.py    what they share: the options several commands take, the one-line error exit
 
@@ -26,7 +27,7 @@ from typing import Annotated
 
 import typer
 
-from tlcbench.bench.cli import check, gallery, listing, perf, policies, reports, reproduce, run, serve
+from tlcbench.bench.cli import check, gallery, listing, perf, policies, reports, reproduce, run, salvage, serve
 
 __all__ = ["app", "main"]
 
@@ -56,7 +57,7 @@ def _options(
 
 
 # The order of `tlcbench --help`.
-for _group in (run, serve, listing, reports, policies, reproduce, perf, gallery, check):
+for _group in (run, serve, listing, reports, policies, reproduce, perf, gallery, check, salvage):
     _group.register(app)
 
 

@@ -34,6 +34,7 @@ class ExecutionOptions:
     episode_timeout: float | None = None
     videos: bool = False  # film every episode (videos/<key>.mp4, frames/<key>.png)
     envs_per_worker: int = 1  # episodes a worker steps in lockstep, with one batched policy call per step
+    stop_grace: float = 0.0  # seconds the episodes in progress may finish after a signal
 
 
 def execution_problem(options: ExecutionOptions) -> str | None:
@@ -48,6 +49,8 @@ def execution_problem(options: ExecutionOptions) -> str | None:
         return f"--retries must be non-negative, got {options.retries}"
     if options.max_errors is not None and options.max_errors < 0:
         return f"--max-errors must be non-negative, got {options.max_errors}"
+    if options.stop_grace < 0:
+        return f"--stop-grace must be non-negative, got {options.stop_grace:g}"
     if options.episode_timeout is not None and options.episode_timeout <= 0:
         return f"--episode-timeout must be positive, got {options.episode_timeout}"
     if options.gpus_per_worker < 0:

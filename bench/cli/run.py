@@ -90,15 +90,8 @@ def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
     from rich.console import Console
 
     from tlcbench.bench.cli.execution import make_executor
-    from tlcbench.bench.driver import (
-        INTERRUPTED_EXIT,
-        TOO_MANY_ERRORS_EXIT,
-        DriveOutcome,
-        build_manifest,
-        drive,
-        resume_command,
-    )
-    from tlcbench.bench.store import EPISODES_FILE, ResultStore, SpecMismatchError
+    from tlcbench.bench.driver import DriveOutcome, build_manifest, drive, resume_command
+    from tlcbench.bench.store import EPISODES_FILE, ResultStore
     from tlcbench.policies.base import ServerInfo
 
     run_id = uuid.uuid4().hex
@@ -107,7 +100,7 @@ def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
         server = getattr(plan.policy, "server", None)  # a policy behind a server: the manifest says which
         server = server if isinstance(server, ServerInfo) else None
         done = store.open(build_manifest(plan.spec, plan.policy.identity, run_id, sys.argv[1:], server))
-    except (SpecMismatchError, ValueError, RuntimeError) as exc:
+    except (ValueError, RuntimeError, OSError) as exc:  # another run's folder, in use, damaged, or a full disk
         plan.policy.close()
         fail(str(exc))
     outcome = DriveOutcome()
@@ -125,23 +118,31 @@ def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
             progress = _RunProgress(err, plan.spec.suite, len(todo), stored)
             with progress.bar:
                 executor = make_executor(options, plan.spec, plan.policy, plan.suite)
-                outcome = drive(store, executor, todo, run_id, progress.add, max_errors=options.max_errors)
+                outcome = drive(
+                    store, executor, todo, run_id, progress.add, options.max_errors, stop_grace=options.stop_grace
+                )
             # The summary of this invocation: errors are no outcome, so never counted as failures.
             err.print(f"ran {outcome.records} episodes, {outcome.errors} errors")
         else:
             plan.policy.close()
-    if outcome.too_many_errors:
+    # Plain echo: a console would wrap the command line, and a wrapped command cannot be pasted back.
+    if outcome.storage_full:
+        typer.echo(
+            f"error: stopped: {outcome.storage_full}; finished episodes are kept in {plan.out}; "
+            f"free some space, then resume with: {resume_command()}",
+            err=True,
+        )
+    elif outcome.too_many_errors:
         typer.echo(
             f"error: stopped: {outcome.errors} error records, more than --max-errors {options.max_errors}; "
             f"finished episodes are kept in {plan.out}; resume with: {resume_command()}",
             err=True,
         )
-        raise typer.Exit(TOO_MANY_ERRORS_EXIT)
-    if outcome.interrupted:
-        # Plain echo: a console would wrap the command line, and a wrapped command cannot be pasted back.
+    elif outcome.interrupted:
         typer.echo(f"interrupted: finished episodes are kept in {plan.out}; resume with:", err=True)
         typer.echo(f"  {resume_command()}", err=True)
-        raise typer.Exit(INTERRUPTED_EXIT)
+    if outcome.exit_code:
+        raise typer.Exit(outcome.exit_code)
     _print_run_table(plan.out)
     typer.echo(f"results: {plan.out / EPISODES_FILE}")
 
@@ -234,6 +235,14 @@ def run(
         float | None,
         typer.Option(help="Seconds an episode may take before it ends as an error.", rich_help_panel="Faults"),
     ] = None,
+    stop_grace: Annotated[
+        float,
+        typer.Option(
+            help="Seconds the episodes in progress may finish after Ctrl-C or SIGTERM (no new one starts); then they "
+            "are abandoned and a resume runs them. Keep it under your scheduler's grace (SLURM, Kubernetes: 30 s).",
+            rich_help_panel="Faults",
+        ),
+    ] = 0.0,
     videos: Annotated[
         bool,
         typer.Option(
@@ -319,7 +328,7 @@ def run(
 
     options = ExecutionOptions(
         workers, executor, address, gpus_per_worker, retries, max_errors, episode_timeout, videos=videos,
-        envs_per_worker=envs_per_worker,
+        envs_per_worker=envs_per_worker, stop_grace=stop_grace,
     )  # fmt: skip
     if (problem := execution_problem(options)) is not None:
         fail(problem)

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+
+import pytest
 
 TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
 ENV = {**os.environ, "MUJOCO_GL": "egl"}
@@ -29,3 +33,19 @@ def error_line(done: subprocess.CompletedProcess[str]) -> str:
     errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1, done.stderr
     return errors[0]
+
+
+@contextlib.contextmanager
+def small_filesystem(where: Path, size: int) -> Iterator[Path]:
+    """A tmpfs of `size` bytes mounted at `where` (a real full disk: writes past it fail with ENOSPC).
+
+    Mounting needs root (as on the project's machines and CI); elsewhere the test is skipped, and says why.
+    """
+    where.mkdir(parents=True)
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {mounted.stderr.decode().strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=False)

@@ -136,7 +136,7 @@ def zero_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, subprocess
 def test_a_run_writes_the_manifest_then_one_record_per_episode(zero_run) -> None:
     out, done = zero_run
     assert done.returncode == 0, done.stderr
-    assert sorted(p.name for p in out.iterdir()) == ["episodes.jsonl", "manifest.json"]
+    assert sorted(p.name for p in out.iterdir()) == [".tlcbench.lock", "episodes.jsonl", "manifest.json"]
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["spec"]["episodes"] == 2 and manifest["spec"]["tasks"] == {"libero_object": [0]}
     assert manifest["spec"]["policy_identity"] == {"name": "zero", "checkpoint": None, "config_digest": ""}

@@ -4,11 +4,23 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+from cli_helpers import small_filesystem
 
-from tlcbench.bench.store import ResultStore, SpecMismatchError, check_writable
+from tlcbench.bench.store import (
+    DAMAGED_FILE,
+    FolderBusyError,
+    ResultStore,
+    SpecMismatchError,
+    StorageFullError,
+    check_writable,
+    salvage_log,
+)
 
 SPEC = {"policy": "scripted", "suite": "libero_object", "tasks": [0, 1], "episodes": 5, "seed": 7}
 
@@ -79,9 +91,38 @@ def test_corrupt_line_in_the_middle_raises_with_its_line_number(tmp_path: Path) 
     damaged = episodes.read_bytes() + b"not json\n" + json.dumps(record("b")).encode() + b"\n"
     episodes.write_bytes(damaged)
 
-    with pytest.raises(ValueError, match=r"episodes\.jsonl, line 2"), ResultStore(tmp_path) as store:
+    with pytest.raises(ValueError, match=r"episodes\.jsonl, line 2") as refused, ResultStore(tmp_path) as store:
         store.open(manifest())
     assert episodes.read_bytes() == damaged  # reported, not repaired or dropped
+    assert str(refused.value).endswith(f"keep the readable records with: tlcbench salvage {tmp_path}")
+
+
+def test_salvage_moves_damaged_duplicate_and_torn_lines_aside_and_a_resume_reruns_them(tmp_path: Path) -> None:
+    with ResultStore(tmp_path) as store:
+        store.open({**manifest(), "command": ["run", "--policy", "scripted", "--out", "x y"]})
+        for key in "abc":
+            store.append(record(key))
+    episodes = tmp_path / "episodes.jsonl"
+    a, b, c = episodes.read_bytes().splitlines(keepends=True)
+    zeros = b"\0" * 40 + b"\n"  # a block of a crashed filesystem
+    episodes.write_bytes(a + zeros + b + b"[1, 2]\n" + a + c + b'{"key": "d", "sta')
+
+    done = salvage_log(tmp_path)
+    assert (done.kept, done.moved) == (3, (2, 4, 5, 7))
+    assert done.command == "tlcbench run --policy scripted --out 'x y'"
+    assert episodes.read_bytes() == a + b + c
+    assert (tmp_path / DAMAGED_FILE).read_bytes() == zeros + b"[1, 2]\n" + a + b'{"key": "d", "sta\n'
+    with ResultStore(tmp_path) as store:
+        assert store.open(manifest()) == {"a", "b", "c"}  # d never finished: a resume runs it
+    assert salvage_log(tmp_path).moved == ()  # an intact log is left as it is
+    assert episodes.read_bytes() == a + b + c
+
+
+def test_salvage_is_refused_while_a_run_holds_the_folder(tmp_path: Path) -> None:
+    with ResultStore(tmp_path) as store:
+        store.open(manifest())
+        with pytest.raises(FolderBusyError, match="in use by another tlcbench run"):
+            salvage_log(tmp_path)
 
 
 def test_different_spec_is_refused_naming_the_field_and_touching_nothing(tmp_path: Path) -> None:
@@ -122,11 +163,50 @@ def test_record_that_is_not_json_writes_nothing(tmp_path: Path) -> None:
     assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 1
 
 
-def test_a_second_writer_on_the_same_folder_is_refused(tmp_path: Path) -> None:
-    with ResultStore(tmp_path) as first:
+def test_a_second_writer_on_the_same_folder_is_refused_also_through_another_path(tmp_path: Path) -> None:
+    (tmp_path / "link").symlink_to(tmp_path / "run")
+    with ResultStore(tmp_path / "run") as first:
         first.open(manifest())
-        with pytest.raises(RuntimeError, match="another process"):
-            ResultStore(tmp_path).open(manifest())
+        before = snapshot(tmp_path / "run")
+        with pytest.raises(FolderBusyError, match=f"link is in use by another tlcbench run \\(pid {os.getpid()} on "):
+            ResultStore(tmp_path / "link").open(manifest())
+        with pytest.raises(FolderBusyError, match="run is in use by another tlcbench run"):
+            ResultStore(tmp_path / "run").open(manifest())
+        assert snapshot(tmp_path / "run") == before  # a refused run changes no file
+
+
+def test_the_lock_of_a_killed_run_does_not_block_a_resume(tmp_path: Path) -> None:
+    holder = (
+        "from tlcbench.bench.store import ResultStore; import sys, time\n"
+        "s = ResultStore(sys.argv[1]); s.open({'spec': {'x': 1}}); print('held', flush=True); time.sleep(60)"
+    )
+    process = subprocess.Popen([sys.executable, "-c", holder, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    assert process.stdout is not None and process.stdout.readline() == "held\n"
+    with pytest.raises(FolderBusyError, match=f"pid {process.pid} on "):
+        ResultStore(tmp_path).open({"spec": {"x": 1}})
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    with ResultStore(tmp_path) as store:
+        assert store.open({"spec": {"x": 1}}) == set()
+
+
+def test_a_record_that_does_not_fit_on_the_disk_is_undone_whole(tmp_path: Path) -> None:
+    with small_filesystem(tmp_path / "disk", 64 * 1024) as disk, ResultStore(disk / "run") as store:
+        store.open(manifest())
+        big = "x" * 1000
+        stored = 0
+        with pytest.raises(StorageFullError) as full:
+            while True:  # about 60 records of 1 kB fit; the one that straddles the end is written in part
+                store.append({**record(f"k{stored}"), "note": big})
+                stored += 1
+        assert str(full.value).startswith(f"no space left writing {disk / 'run' / 'episodes.jsonl'} (")
+        assert str(full.value).endswith("(No space left on device; 0 B free on its disk)")
+        lines = (disk / "run" / "episodes.jsonl").read_bytes().split(b"\n")
+        assert lines[-1] == b"" and len(lines) - 1 == stored > 10  # whole lines only
+        with pytest.raises(StorageFullError):
+            store.save_media(f"k{stored}", {"video": b"v" * 100_000, "first_frame": b"f" * 10})
+        assert not (disk / "run" / "videos").exists() or not any((disk / "run" / "videos").iterdir())
+        assert not (disk / "run" / "frames").exists()
 
 
 def test_check_writable_accepts_new_and_existing_folders_and_creates_nothing(tmp_path: Path) -> None:

@@ -1,7 +1,9 @@
 """Policies that fail on purpose, as entry points: a spawned worker or a Ray actor finds them by name.
 
 All act like the random policy until their fault. `fault_segv_once` segfaults only while the file named by
-`TLCBENCH_FAULT_MARKER` does not exist yet (it creates it first), so a retried episode succeeds.
+`TLCBENCH_FAULT_MARKER` does not exist yet (it creates it first), so a retried episode succeeds; so do the
+`_once` policies below. `fault_oom` moves its process into the memory cgroup named by `TLCBENCH_FAULT_CGROUP`
+(whose limit the test set) and allocates until the kernel's out-of-memory killer ends it.
 """
 
 from __future__ import annotations
@@ -78,3 +80,50 @@ class HangingPolicy(RandomPolicy):
     def act(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
         time.sleep(3600)
         raise AssertionError("unreachable")
+
+
+def _first_time() -> bool:
+    """True once per marker file (it is created by the first call)."""
+    marker = Path(os.environ["TLCBENCH_FAULT_MARKER"])
+    if marker.exists():
+        return False
+    marker.touch()
+    return True
+
+
+class MemoryHogPolicy(RandomPolicy):
+    """On its first action joins the test's memory cgroup and fills memory until the kernel kills its process."""
+
+    name = "fault_oom"
+
+    def act(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
+        if self._hogs():
+            cgroup = Path(os.environ["TLCBENCH_FAULT_CGROUP"])
+            (cgroup / "cgroup.procs").write_text(str(os.getpid()))
+            hoard = []
+            for _ in range(256):  # 4 GiB at most: a cgroup that did not limit must not take the machine
+                hoard.append(np.ones(16 << 20, dtype=np.uint8))  # written, so every page is charged
+            raise AssertionError(f"still alive with {len(hoard) * 16} MiB in {cgroup}")
+        return super().act(observation, instruction)
+
+    def _hogs(self) -> bool:
+        return True
+
+
+class MemoryHogOncePolicy(MemoryHogPolicy):
+    """fault_oom, the first time only."""
+
+    name = "fault_oom_once"
+
+    def _hogs(self) -> bool:
+        return _first_time()
+
+
+class MemoryErrorPolicy(RandomPolicy):
+    """Asks for more memory than any address space holds (1 PiB): a real MemoryError, on every first action."""
+
+    name = "fault_memoryerror"
+
+    def act(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
+        np.empty(1 << 50, dtype=np.uint8)
+        raise AssertionError("1 PiB allocated")
