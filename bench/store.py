@@ -159,11 +159,12 @@ def hold_folder(out: Path) -> Any:
 def _note_holder(lock: Any) -> None:
     """Who holds the lock, for the message of a run refused meanwhile (a stale text is harmless: the lock is the
     truth). Written once the open succeeded, so that a refused open changes no file."""
-    lock.seek(0)
-    lock.truncate()
     since = datetime.now(UTC).isoformat(timespec="seconds")
-    lock.write(f"pid {os.getpid()} on {platform.node()} since {since}\n")
-    lock.flush()
+    with contextlib.suppress(OSError):  # only a courtesy to the refused: a full disk must not stop the run here
+        lock.seek(0)
+        lock.truncate()
+        lock.write(f"pid {os.getpid()} on {platform.node()} since {since}\n")
+        lock.flush()
 
 
 def _fsync_dir(folder: Path) -> None:

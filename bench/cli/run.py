@@ -90,8 +90,8 @@ def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
     from rich.console import Console
 
     from tlcbench.bench.cli.execution import make_executor
-    from tlcbench.bench.driver import DriveOutcome, build_manifest, drive, resume_command
-    from tlcbench.bench.store import EPISODES_FILE, ResultStore
+    from tlcbench.bench.driver import STORAGE_FULL_EXIT, DriveOutcome, build_manifest, drive, resume_command
+    from tlcbench.bench.store import EPISODES_FILE, ResultStore, StorageFullError
     from tlcbench.policies.base import ServerInfo
 
     run_id = uuid.uuid4().hex
@@ -100,7 +100,11 @@ def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
         server = getattr(plan.policy, "server", None)  # a policy behind a server: the manifest says which
         server = server if isinstance(server, ServerInfo) else None
         done = store.open(build_manifest(plan.spec, plan.policy.identity, run_id, sys.argv[1:], server))
-    except (ValueError, RuntimeError, OSError) as exc:  # another run's folder, in use, damaged, or a full disk
+    except StorageFullError as exc:  # not even the manifest fits
+        plan.policy.close()
+        typer.echo(f"error: {exc}; nothing was stored", err=True)
+        raise typer.Exit(STORAGE_FULL_EXIT) from None
+    except (ValueError, RuntimeError, OSError) as exc:  # another run's folder, in use, or damaged
         plan.policy.close()
         fail(str(exc))
     outcome = DriveOutcome()
