@@ -26,7 +26,7 @@ from urllib.parse import quote
 
 from tlcbench.reports.coverage import coverage_line
 from tlcbench.reports.layouts import GROUP_COLUMNS, UNPERTURBED, Layout, policy_identity, policy_labels
-from tlcbench.reports.record_format import MANIFEST_FILE, frame_path, has_outcome, video_path
+from tlcbench.reports.record_format import MANIFEST_FILE, MEDIA_MISSING, frame_path, has_outcome, video_path
 from tlcbench.reports.records import RunRecords
 from tlcbench.reports.render import render_layout
 
@@ -214,6 +214,8 @@ def _episodes_section(records: Sequence[Mapping[str, Any]], folders: Mapping[str
         group, name, level = _perturbation(record)
         video = video_path(folders[key], key) if key in folders else None
         link = f'<a href="{_e(_link(video, page_dir))}">video</a>' if video is not None and video.is_file() else ""
+        if not link and record.get(MEDIA_MISSING):  # filmed, but the disk was full: say so rather than nothing
+            link = f'<span title="{_e(record[MEDIA_MISSING])}">missing</span>'
         outcome = _outcome(record)
         cells = [
             _e(labels[policy_identity(record)]),

@@ -126,14 +126,15 @@ def _rss_mb() -> float:
 
 
 @pytest.mark.slow
-def test_a_worker_stays_flat_in_memory_over_hundreds_of_episodes() -> None:
-    # A hard reset leaks ~30 MB of GL memory: 200 of them would grow the process by gigabytes.
+def test_a_worker_stays_flat_in_memory_over_many_episodes() -> None:
+    # A hard reset leaks ~30 MB of GL memory: the 60 episodes measured would grow the process by 1.8 GB, against the
+    # 40 MB allowed (200 episodes before 2026-12-18: 75 s, for no more power to see a leak of that size).
     spec = RunSpec(
         policy="first_frame", checkpoint=None, suite="libero_object", tasks={"libero_object": (0,)},
-        episodes=50, max_steps=2, perturbations=(("lighting",), ("table_texture",)), levels=(2, 5),
+        episodes=20, max_steps=2, perturbations=(("lighting",), ("table_texture",)), levels=(2, 5),
     )  # fmt: skip
     episodes = spec.expand(SUITES.get("libero_object"), _FirstFramePolicy.identity)
-    assert len(episodes) == 200
+    assert len(episodes) == 80
     worker = Worker(_FirstFramePolicy(), SUITES.get("libero_object"))
     try:
         rss = []
@@ -144,4 +145,4 @@ def test_a_worker_stays_flat_in_memory_over_hundreds_of_episodes() -> None:
                 rss.append(_rss_mb())
     finally:
         worker.close()
-    assert rss[1] - rss[0] < 40, f"memory grew {rss[1] - rss[0]:.0f} MB over 180 episodes"
+    assert rss[1] - rss[0] < 40, f"memory grew {rss[1] - rss[0]:.0f} MB over 60 episodes"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -16,6 +17,7 @@ from test_layouts import BASELINE, OURS, group_records
 from tlcbench.reports.html import ReportInputs, write_report
 from tlcbench.reports.layouts import success_layout
 from tlcbench.reports.plots import severity_figure, success_bars_figure
+from tlcbench.reports.record_format import MEDIA_MISSING
 from tlcbench.reports.records import frame_path, load_runs, video_path
 
 CHROMIUM_FLAGS = [
@@ -43,6 +45,13 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
         Image.fromarray(frame).save(frame_path(runs[1], key))
     video_path(runs[1], f"{OURS}-None-v1").parent.mkdir()
     video_path(runs[1], f"{OURS}-None-v1").write_bytes(b"not really a video")
+    # u1 was filmed on a full disk: its record says why it has no video (bench.driver), and no file exists.
+    log = runs[1] / "episodes.jsonl"
+    lines = [json.loads(line) for line in log.read_text().splitlines()]
+    for record in lines:
+        if record["key"] == f"{OURS}-None-u1":
+            record[MEDIA_MISSING] = "no space left writing x.mp4 (No space left on device; 0 B free on its disk)"
+    log.write_text("".join(json.dumps(record) + "\n" for record in lines))
 
     loaded = load_runs(runs)
     records = [r for run in loaded for r in run.records]
@@ -72,6 +81,11 @@ def test_frames_and_videos_are_shown_when_the_run_saved_them(report: Path) -> No
     links = re.findall(r'href="([^"]*)"', page)
     assert links == [f"../runs/{OURS}/videos/{OURS}-None-v1.mp4"]  # relative: moves with the runs
     assert (report.parent / links[0]).resolve().is_file()
+    # A video the full disk refused is named missing, never linked.
+    assert (
+        page.count('<span title="no space left writing x.mp4 (No space left on device; 0 B free on its disk)">missing')
+        == 1
+    )
 
 
 def chromium() -> str:
