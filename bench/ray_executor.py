@@ -7,14 +7,22 @@ Ray is an optional extra (``pip install 'tlcbench[ray]'``), imported only when t
 
 Each actor runs one episode at a time (so a timeout names exactly one episode) with the same `Worker` as the
 local executors, so keys and records do not depend on the executor. The driver stays the only writer. An actor
-that dies (segfault, OOM kill, lost node) turns its episode into an error record and is replaced by a fresh
-one; Ray's own restarts and task retries are off, so that the caller's `--retries` alone decides.
+that dies (segfault, OOM kill, lost node) turns its episodes into error records ("WorkerDied: ...") and is replaced
+by a fresh one; Ray's own restarts and task retries are off, so that the caller's `--retries` alone decides.
+
+Episodes go only to actors that are up (their `__ray_ready__` answered): a replacement that cannot be placed (its
+node gone, no free CPU or GPU) holds none while the others run them, and an episode's `episode_timeout` clock starts
+when a ready actor takes it. If episodes wait with no actor up or working for STALL_WARNING_S, a warning on stderr
+says so, once per stall, and the run keeps waiting (a cluster may get nodes back; Ctrl-C stops it, a re-run
+resumes). An actor whose creation fails (tlcbench missing on its node) would fail again: each one that does ends
+a chunk of episodes as errors, as it would have had it taken them, so such a run ends instead of waiting.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import time
 from collections.abc import Iterable, Iterator
 from typing import Any
@@ -27,6 +35,8 @@ __all__ = ["RayExecutor", "import_ray"]
 
 # How long a finished run waits for each actor to close its env and policy before it is killed.
 CLOSE_TIMEOUT_S = 10.0
+# After how long without an actor ready or working, while episodes wait, the run says so on stderr (once).
+STALL_WARNING_S = 60.0
 
 
 def import_ray() -> Any:
@@ -112,56 +122,117 @@ class RayExecutor:
         actor_class = ray.remote(
             num_cpus=self.cpus_per_worker, num_gpus=self.gpus_per_worker, max_restarts=0, max_task_retries=0
         )(_EpisodeActor)
-        actors = [actor_class.remote(self.setup) for _ in range(self.workers)]
-        idle = list(range(self.workers))
+        # Every actor index is in exactly one of: starting (its ready call pending), idle, in flight.
+        actors: list[Any] = [None] * self.workers
+        starting: dict[Any, int] = {}  # ref of an actor's ready call -> actor index
+        idle: list[int] = []
         in_flight: dict[Any, tuple[int, list[EpisodeSpec], float]] = {}  # ref -> actor index, episodes, start
         pending = EpisodeChunks(episodes, self.setup.envs_per_worker)
+        waiting: list[EpisodeSpec] | None = None  # a chunk taken from `pending` that no ready actor took yet
+        stalled_since: float | None = None  # since when a chunk waits with no actor ready or working
+        warned = False
         finished = False
+
+        def start(index: int) -> None:
+            # Handed chunks only once ready: one that cannot be placed (its node gone, no free CPU) just waits.
+            actors[index] = actor_class.remote(self.setup)
+            starting[actors[index].__ray_ready__.remote()] = index
 
         def replace(index: int) -> None:
             with contextlib.suppress(Exception):
                 ray.kill(actors[index], no_restart=True)
-            actors[index] = actor_class.remote(self.setup)
+            start(index)
 
+        for index in range(self.workers):
+            start(index)
         try:
             while not self._stopping:
-                while idle and (chunk := next(pending, None)) is not None:
+                while idle:
+                    chunk = waiting if waiting is not None else next(pending, None)
+                    waiting = None
+                    if chunk is None:
+                        break
                     index = idle.pop()
                     in_flight[actors[index].run.remote(chunk, self.episode_timeout)] = (index, chunk, time.monotonic())
-                if not in_flight:
-                    finished = True
-                    return
+                if not in_flight and waiting is None:
+                    waiting = next(pending, None)  # more to run, though no actor is ready to take it?
+                    if waiting is None:
+                        finished = True
+                        return
+                if waiting is not None and not in_flight:
+                    stalled_since = stalled_since or time.monotonic()
+                    if not warned and time.monotonic() - stalled_since > STALL_WARNING_S:
+                        warned = True
+                        self._warn_stalled(ray, time.monotonic() - stalled_since)
+                else:
+                    stalled_since, warned = None, False
                 # A timeout, to notice a stop request or an episode over time.
-                done, _ = ray.wait(list(in_flight), num_returns=1, timeout=STOP_POLL_S)
-                for ref in done:  # also after a stop request: a finished episode is worth keeping
+                done, _ = ray.wait([*in_flight, *starting], num_returns=1, timeout=STOP_POLL_S)
+                for ref in done:
+                    if ref in starting:
+                        index = starting.pop(ref)
+                        try:
+                            ray.get(ref)
+                        except RayActorError as exc:
+                            # Died before it ran anything: its node was lost (replaced, nothing lost with it), or
+                            # its creation failed, which would recur: a chunk ends as errors, as if handed to it.
+                            replace(index)
+                            if exc.actor_init_failed and (chunk := waiting or next(pending, None)) is not None:
+                                waiting = None
+                                yield from (error_record(spec, _died(exc)) for spec in chunk)
+                        else:
+                            idle.append(index)
+                        continue
+                    # Also after a stop request: a finished episode is worth keeping.
                     index, chunk, _ = in_flight.pop(ref)
-                    idle.append(index)
                     try:
                         records = ray.get(ref)
                     except RayActorError as exc:
-                        died = f"WorkerDied: the Ray actor died ({type(exc).__name__})"
-                        records = [error_record(spec, died) for spec in chunk]
+                        records = [error_record(spec, _died(exc)) for spec in chunk]
                         replace(index)
                     except Exception as exc:  # raised in the actor outside the episode, or not serializable
                         last = (str(exc).strip().splitlines() or [""])[-1]  # a remote traceback ends with the message
                         records = [error_record(spec, f"{type(exc).__name__}: {last}") for spec in chunk]
+                        idle.append(index)
+                    else:
+                        idle.append(index)
                     yield from records
                 if self.episode_timeout is not None:
                     now = time.monotonic()
-                    for ref, (index, chunk, start) in list(in_flight.items()):
+                    for ref, (index, chunk, start_s) in list(in_flight.items()):
                         # A chunk in lockstep ends its own late episodes; this ends a hung actor.
-                        if now - start > self.episode_timeout * len(chunk):
+                        if now - start_s > self.episode_timeout * len(chunk):
                             del in_flight[ref]
                             replace(index)  # kills the hung actor's process
-                            idle.append(index)
                             for spec in chunk:
                                 yield error_record(spec, timeout_message(self.episode_timeout))
         finally:
             if finished:
                 with contextlib.suppress(Exception):
-                    ray.get([actor.close.remote() for actor in actors], timeout=CLOSE_TIMEOUT_S)
+                    ray.get([actors[index].close.remote() for index in idle], timeout=CLOSE_TIMEOUT_S)
             for actor in actors:
                 with contextlib.suppress(Exception):
                     ray.kill(actor, no_restart=True)
             if started_ray:
                 ray.shutdown()
+
+    def _warn_stalled(self, ray: Any, seconds: float) -> None:
+        """Said once per stall: episodes wait and no actor is ready (none placeable, or each one's node lost)."""
+        need = f"{self.cpus_per_worker:g} CPU" + (f", {self.gpus_per_worker:g} GPU" if self.gpus_per_worker else "")
+        try:
+            free = ", ".join(f"{k} {v:g}" for k, v in sorted(ray.available_resources().items()) if k in ("CPU", "GPU"))
+        except Exception:
+            free = "unknown"
+        print(
+            f"warning: no Ray actor has been ready for {seconds:.0f} s (each needs {need}; the cluster has "
+            f"{free or 'nothing'} free): still waiting; Ctrl-C stops, re-running the command resumes",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+def _died(exc: Exception) -> str:
+    """The error of an episode whose actor died, with Ray's cause in short (its process died, its node died...)."""
+    lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
+    cause = f": {lines[-1].split('. ')[0].rstrip('.')}" if len(lines) > 1 else ""  # the first sentence of the last
+    return f"WorkerDied: the Ray actor died ({type(exc).__name__}{cause})"

@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,7 @@ from typing import Any
 import pytest
 from cli_helpers import TLCBENCH
 
+from tlcbench.bench import ray_executor
 from tlcbench.bench.episodes import EpisodeSpec, RunSpec
 from tlcbench.bench.executors import InProcessExecutor, Worker, WorkerSetup
 from tlcbench.bench.faults import RetryingExecutor
@@ -153,10 +155,39 @@ def test_lockstep_chunks_on_a_ray_actor_resume_a_local_run_to_the_same_records(
 
 
 def test_a_hung_actor_is_killed_at_the_timeout_and_replaced(ray_cluster: dict[str, Any]) -> None:
-    # The clock includes starting the actor and building its env (~10 s on a loaded machine).
+    # The clock starts once the actor is up; it includes building its env (~3 s, ~10 s on a loaded machine).
     setup = WorkerSetup(suite=SUITE, policy="fault_hang")
-    (record,) = RayExecutor(setup, workers=1, episode_timeout=30).run(episodes(1, "fault_hang"))
+    (record,) = RayExecutor(setup, workers=1, episode_timeout=15).run(episodes(1, "fault_hang"))
     assert record["status"] == "error" and record["error"].startswith("timeout: ")
+
+
+def test_with_no_actor_placeable_the_run_says_so_once_and_stops_on_request(
+    ray_cluster: dict[str, Any], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Actors that need a GPU on this CPU-only Ray are never placed: the episode waits (no actor was ever ready to
+    take it), the run says so once on stderr, and a stop request ends it with nothing run."""
+    monkeypatch.setattr(ray_executor, "STALL_WARNING_S", 0.5)
+    executor = RayExecutor(WorkerSetup(suite=SUITE, policy="random"), workers=1, gpus_per_worker=1)
+    stop = threading.Timer(2.0, executor.request_stop)
+    stop.start()
+    try:
+        assert list(executor.run(episodes(1))) == []
+    finally:
+        stop.cancel()
+    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: ")]
+    assert len(warnings) == 1 and "no Ray actor has been ready" in warnings[0] and "1 GPU" in warnings[0], warnings
+
+
+class _Unimportable(WorkerSetup):
+    """A setup that Ray's workers cannot unpickle (this test module is not on their path): as if tlcbench were
+    not installed on a node, every actor dies creating itself."""
+
+
+def test_actors_that_cannot_start_end_the_episodes_as_errors_not_a_hung_run(ray_cluster: dict[str, Any]) -> None:
+    setup = _Unimportable(suite=SUITE, policy="random")
+    records = list(RetryingExecutor(RayExecutor(setup, workers=1), retries=1).run(episodes(2)))
+    assert [(r["status"], r["retries"]) for r in records] == [("error", 1)] * 2
+    assert all(r["error"].startswith("WorkerDied: the Ray actor died (ActorDiedError") for r in records)
 
 
 def test_official_variants_resume_on_ray_to_the_same_records(ray_cluster: dict[str, Any], tmp_path: Path) -> None:
