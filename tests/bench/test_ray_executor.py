@@ -1,39 +1,44 @@
-"""The Ray executor on a real local Ray (2 CPUs, loopback only): the records of the local executors, and a dead
-actor's episode becomes an error record, is retried, and its actor is replaced."""
+"""The Ray executor on a real local Ray (2 CPUs, loopback only): the records of the local executors; a dead actor's
+episodes (a segfault, a SIGKILL mid-chunk) become error records, are retried on the actor that replaces it, and give
+the records of an undisturbed run; a driver SIGKILLed mid-run is resumed; actors that cannot start or cannot be
+placed neither hang the run nor get episodes. A node lost from a cluster: test_ray_faults.py."""
 
 from __future__ import annotations
 
 import json
 import os
 import shutil
+import signal
 import subprocess
-import sys
 import tempfile
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from cli_helpers import TLCBENCH
+from cli_helpers import TLCBENCH, stored_records
+from ray_helpers import (
+    RAY_ENV,
+    SUITE,
+    Observed,
+    by_key,
+    end_processes_using,
+    episodes,
+    fault_policy,
+    install_fault_plugin,
+)
 
 from tlcbench.bench import ray_executor
-from tlcbench.bench.episodes import EpisodeSpec, RunSpec
 from tlcbench.bench.executors import InProcessExecutor, Worker, WorkerSetup
 from tlcbench.bench.faults import RetryingExecutor
 from tlcbench.bench.ray_executor import RayExecutor
 from tlcbench.bench.registry import SUITES
-from tlcbench.policies.base import PolicyIdentity
 from tlcbench.policies.baselines import RandomPolicy
 from tlcbench.policies.tiny import TinyEncoders, save_untrained
-from tlcbench.reports.record_format import TIMING_FIELDS
 
 pytestmark = pytest.mark.slow
-
-SUITE = "libero_object"
-PLUGINS = Path(__file__).parents[1] / "plugins"
-# Before Ray starts: every listener on loopback, no usage report (shared/ENVIRONMENT.md, "Ray").
-RAY_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
 
 
 @pytest.fixture(scope="module")
@@ -41,13 +46,12 @@ def ray_cluster() -> Iterator[dict[str, Any]]:
     """One local Ray for this module's tests (each start costs ~5 s); its workers see the fault plugin."""
     # Short and outside pytest's folders: Ray's socket paths must stay under 107 characters.
     temp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))
-    site = temp / "site"
-    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target"]
-    subprocess.run([*pip, str(site), str(PLUGINS / "fault_plugin")], check=True, capture_output=True)
-    saved = {k: os.environ.get(k) for k in [*RAY_ENV, "PYTHONPATH", "TLCBENCH_FAULT_MARKER"]}
+    site = install_fault_plugin(temp / "site")
+    markers = {"TLCBENCH_FAULT_MARKER": str(temp / "crashed"), "TLCBENCH_FAULT_KILL_MARKER": str(temp / "killed")}
+    saved = {k: os.environ.get(k) for k in [*RAY_ENV, "PYTHONPATH", *markers]}
     # Before ray is imported (it reads the binding variable then). Ray's processes, actors included, inherit
     # this environment at ray.init: the plugin is found there, and the other tests never see it.
-    os.environ.update(RAY_ENV, PYTHONPATH=str(site), TLCBENCH_FAULT_MARKER=str(temp / "crashed"))
+    os.environ.update(RAY_ENV, PYTHONPATH=str(site), **markers)
     try:
         ray = pytest.importorskip("ray")
         ray.init(num_cpus=2, include_dashboard=False, _temp_dir=str(temp / "t"), log_to_driver=False)
@@ -58,23 +62,10 @@ def ray_cluster() -> Iterator[dict[str, Any]]:
             else:
                 os.environ[key] = value
     try:
-        yield {"ray": ray, "temp": temp, "address": ray.get_runtime_context().gcs_address}
+        yield {"ray": ray, "temp": temp, "site": site, "address": ray.get_runtime_context().gcs_address}
     finally:
         ray.shutdown()
         shutil.rmtree(temp, ignore_errors=True)
-
-
-def episodes(n: int, policy: str = "random") -> list[EpisodeSpec]:
-    spec = RunSpec(policy=policy, checkpoint=None, suite=SUITE, tasks={SUITE: (0,)}, episodes=n, max_steps=5)
-    return spec.expand(SUITES.get(SUITE), PolicyIdentity(policy))
-
-
-def outcome(record: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in record.items() if k not in TIMING_FIELDS}
-
-
-def by_key(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    return {r["key"]: outcome(r) for r in records}
 
 
 def test_ray_listens_on_loopback_only(ray_cluster: dict[str, Any]) -> None:
@@ -105,6 +96,29 @@ def test_a_dead_actor_is_an_error_record_then_retried_on_a_fresh_actor(ray_clust
     assert sorted((r["status"], r["retries"]) for r in retried) == [("ok", 0), ("ok", 1)]
 
 
+def test_an_actor_killed_mid_chunk_has_its_chunk_run_again_to_the_records_of_an_undisturbed_run(
+    ray_cluster: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """fault_kill_once SIGKILLs its actor at the third step of a chunk of two episodes in lockstep: both end as
+    WorkerDied errors, run again on the actor that replaced it, and give the records of a run nobody killed."""
+    marker = ray_cluster["temp"] / "killed"
+    marker.unlink(missing_ok=True)  # the first actor to reach the third step dies
+    specs = episodes(2, "fault_kill_once")
+    setup = WorkerSetup(suite=SUITE, policy="fault_kill_once", envs_per_worker=2)
+    observed = Observed(RayExecutor(setup, workers=1))
+    retried = list(RetryingExecutor(observed, retries=1).run(specs))
+    died = "WorkerDied: the Ray actor died (ActorDiedError: The actor is dead because its worker process has died)"
+    assert [(r["status"], r["error"]) for r in observed.records[:2]] == [("error", died)] * 2
+    assert [(r["status"], r["steps"], r["retries"]) for r in retried] == [("ok", 5, 1)] * 2
+    # Undisturbed: the same lockstep chunk in this process (the marker exists: it kills nothing).
+    assert marker.exists()
+    monkeypatch.setenv("TLCBENCH_FAULT_KILL_MARKER", str(marker))
+    worker = Worker(fault_policy(ray_cluster["site"], "fault_kill_once")(), SUITES.get(SUITE), envs_per_worker=2)
+    undisturbed = list(InProcessExecutor(worker).run(specs))
+    worker.close()
+    assert by_key(retried, "retries") == by_key(undisturbed, "retries")  # only `retries` tells them apart
+
+
 def _local_then_resumed_on_ray(
     ray_cluster: dict[str, Any],
     tmp_path: Path,
@@ -131,10 +145,46 @@ def _local_then_resumed_on_ray(
     return local, run(resumed, "--executor", "ray", "--address", ray_cluster["address"], *on_ray)
 
 
-def test_a_local_run_resumes_on_ray_to_the_same_records(ray_cluster: dict[str, Any], tmp_path: Path) -> None:
-    args = ["run", "--policy", "random", "--suite", SUITE, "--tasks", "0", "--episodes", "2", "--max-steps", "5"]
-    local, resumed = _local_then_resumed_on_ray(ray_cluster, tmp_path, args, kept=1)
-    assert by_key(resumed) == by_key(local)
+def test_a_ray_run_whose_driver_was_killed_resumes_to_the_records_of_an_uninterrupted_run(
+    ray_cluster: dict[str, Any], tmp_path: Path
+) -> None:
+    """`--executor ray` SIGKILLed after its first record (it started its own Ray), re-run on Ray: every episode
+    stored once, with the records of an uninterrupted local run."""
+    args = ["run", "--policy", "random", "--suite", SUITE, "--tasks", "0", "--episodes", "6", "--max-steps", "5"]
+    killed, local = tmp_path / "killed", tmp_path / "local"
+    own_ray = Path(tempfile.mkdtemp(prefix="rayk", dir="/tmp"))  # the driver's own Ray keeps everything here
+    env = {**os.environ, **RAY_ENV, "MUJOCO_GL": "egl"}
+    driver = subprocess.Popen(
+        [TLCBENCH, *args, "--out", str(killed), "--executor", "ray", "--workers", "2"],
+        env={**env, "RAY_TMPDIR": str(own_ray)},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not stored_records(killed):
+            assert driver.poll() is None and time.monotonic() < deadline, "the run ended before the kill"
+            time.sleep(0.02)
+        driver.send_signal(signal.SIGKILL)
+        driver.wait()
+    finally:
+        driver.kill()
+        driver.wait()
+        # Its Ray outlives it in part (its agents do): end what this test started, by id.
+        end_processes_using(own_ray)
+        shutil.rmtree(own_ray, ignore_errors=True)
+    assert 1 <= len(stored_records(killed)) < 6, "the kill came too late to interrupt the run"
+
+    def run(out: Path, *extra: str) -> list[dict[str, Any]]:
+        done = subprocess.run(
+            [TLCBENCH, *args, "--out", str(out), *extra], env=env, capture_output=True, text=True, timeout=600
+        )
+        assert done.returncode == 0, done.stderr
+        return stored_records(out)
+
+    resumed = run(killed, "--executor", "ray", "--address", ray_cluster["address"], "--workers", "2")
+    assert len(resumed) == len({r["key"] for r in resumed}) == 6  # none twice, none missing
+    assert by_key(resumed) == by_key(run(local))
 
 
 def test_lockstep_chunks_on_a_ray_actor_resume_a_local_run_to_the_same_records(

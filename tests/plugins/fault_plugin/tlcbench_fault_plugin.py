@@ -1,7 +1,9 @@
 """Policies that fail on purpose, as entry points: a spawned worker or a Ray actor finds them by name.
 
 All act like the random policy until their fault. `fault_segv_once` segfaults only while the file named by
-`TLCBENCH_FAULT_MARKER` does not exist yet (it creates it first), so a retried episode succeeds.
+`TLCBENCH_FAULT_MARKER` does not exist yet (it creates it first), so a retried episode succeeds; `fault_kill_once`
+likewise with `TLCBENCH_FAULT_KILL_MARKER`, mid-episode and also in lockstep; `fault_pause` pauses only in a process
+that inherited `TLCBENCH_FAULT_PAUSE` (a Ray node started with it), so the test can remove that node meanwhile.
 """
 
 from __future__ import annotations
@@ -9,8 +11,9 @@ from __future__ import annotations
 import os
 import signal
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -57,6 +60,71 @@ class SegfaultOncePolicy(RandomPolicy):
             marker.touch()
             os.kill(os.getpid(), signal.SIGSEGV)
             time.sleep(10)
+        return super().act(observation, instruction)
+
+
+def _first_to_create(marker: str) -> bool:
+    """Creates the file `marker`: True only for the one process that created it."""
+    try:
+        os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    return True
+
+
+class KillOncePolicy(RandomPolicy):
+    """SIGKILLs its own process at its third action, unless the marker file exists (which it creates first).
+
+    It batches (`--envs-per-worker K`): with K episodes in lockstep the process dies with all of them mid-way. Its
+    actions are the random policy's, from each episode's own seed, alone or batched.
+    """
+
+    name = "fault_kill_once"
+    batches: ClassVar[bool] = True
+    KILL_AT_STEP = 3
+
+    def __init__(self, checkpoint: str | None = None, **options: Any) -> None:
+        super().__init__(checkpoint, **options)
+        self._steps = 0
+
+    def _step(self, steps: int) -> None:
+        if steps == self.KILL_AT_STEP and _first_to_create(os.environ["TLCBENCH_FAULT_KILL_MARKER"]):
+            os.kill(os.getpid(), signal.SIGKILL)
+            time.sleep(10)
+            raise AssertionError("still alive after SIGKILL")
+
+    def reset(self, seed: np.random.SeedSequence, task: Any) -> None:
+        super().reset(seed, task)
+        self._steps = 0
+
+    def act(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
+        self._steps += 1
+        self._step(self._steps)
+        return super().act(observation, instruction)
+
+    def begin_episode(self, seed: np.random.SeedSequence, task: Any) -> dict[str, Any]:
+        return {"rng": np.random.default_rng(seed), "steps": 0}
+
+    def act_batch(
+        self, states: Sequence[dict[str, Any]], observations: Sequence[dict[str, Any]], instructions: Sequence[str]
+    ) -> list[np.ndarray]:
+        for state in states:
+            state["steps"] += 1
+            self._step(state["steps"])
+        return [state["rng"].uniform(-1.0, 1.0, size=7) for state in states]
+
+
+class PausePolicy(RandomPolicy):
+    """In a process started with `TLCBENCH_FAULT_PAUSE` set, touches that file at its first action and sleeps five
+    minutes (to be ended with its node); elsewhere the random policy."""
+
+    name = "fault_pause"
+
+    def act(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
+        marker = os.environ.get("TLCBENCH_FAULT_PAUSE")
+        if marker:
+            Path(marker).touch()
+            time.sleep(300)
         return super().act(observation, instruction)
 
 
