@@ -34,6 +34,7 @@ LONGEST_FIRST = (
     "test_durability.py",  # 47
     "test_remote_openpi.py",  # ~40
     "test_remote_vlaeval.py",  # ~30-35: one LIBERO run of 2 episodes in lockstep (22-24), its resume, a refused one
+    "test_ray_faults.py",  # ~18: a two-node Ray cluster (7), a node removed mid-episode (9)
 )
 
 
