@@ -25,7 +25,7 @@ LONGEST_FIRST = (
     "test_lockstep.py",  # 276
     "test_conformance.py",  # ~250 (368 before its noise perturbations went to one suite)
     "test_soft_reset.py",  # 173
-    "test_ray_executor.py",  # 169
+    "test_ray_executor.py",  # ~190: + an actor killed mid-chunk, the driver killed and resumed (replaced a 13 s one)
     "test_serve.py",  # ~140: a server killed during a 2-worker run (75), served LIBERO episodes (28)
     "test_perf.py",  # 144
     "test_faults.py",  # ~110: + memory exhausted twice, two runs on one folder; the hung worker's timeout 40 -> 15 s
@@ -34,6 +34,7 @@ LONGEST_FIRST = (
     "test_cli.py",  # 61
     "test_remote_openpi.py",  # ~40
     "test_remote_vlaeval.py",  # ~30-35: one LIBERO run of 2 episodes in lockstep (22-24), its resume, a refused one
+    "test_ray_faults.py",  # ~18: a two-node Ray cluster (7), a node removed mid-episode (9)
 )
 
 
