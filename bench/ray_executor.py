@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Iterable, Iterator
 from typing import Any
@@ -111,7 +113,14 @@ class RayExecutor:
         if ray.is_initialized():
             return False
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        main = threading.current_thread() is threading.main_thread()
+        handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
         ray.init(address=self.address, include_dashboard=False, log_to_driver=False)
+        # Ray's core installs its own SIGTERM handler, which aborts the driver: the driver's handler (a preempted
+        # run stops cleanly and says how to resume, bench.driver) must stay the one that answers.
+        for sig, handler in handlers.items():
+            if handler is not None:
+                signal.signal(sig, handler)
         return True
 
     def run(self, episodes: Iterable[EpisodeSpec]) -> Iterator[dict[str, Any]]:

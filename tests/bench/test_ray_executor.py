@@ -145,35 +145,52 @@ def _local_then_resumed_on_ray(
     return local, run(resumed, "--executor", "ray", "--address", ray_cluster["address"], *on_ray)
 
 
-def test_a_ray_run_whose_driver_was_killed_resumes_to_the_records_of_an_uninterrupted_run(
+def test_a_ray_run_preempted_then_killed_resumes_to_the_records_of_an_uninterrupted_run(
     ray_cluster: dict[str, Any], tmp_path: Path
 ) -> None:
-    """`--executor ray` SIGKILLed after its first record (it started its own Ray), re-run on Ray: every episode
-    stored once, with the records of an uninterrupted local run."""
+    """`--executor ray` (it started its own Ray) preempted by SIGTERM to its process group after its first record:
+    it stops cleanly, exit 143 with the command that resumes; resumed on Ray and SIGKILLed after one more record,
+    then resumed again: every episode stored once, with the records of an uninterrupted local run."""
     args = ["run", "--policy", "random", "--suite", SUITE, "--tasks", "0", "--episodes", "6", "--max-steps", "5"]
     killed, local = tmp_path / "killed", tmp_path / "local"
     own_ray = Path(tempfile.mkdtemp(prefix="rayk", dir="/tmp"))  # the driver's own Ray keeps everything here
     env = {**os.environ, **RAY_ENV, "MUJOCO_GL": "egl"}
-    driver = subprocess.Popen(
-        [TLCBENCH, *args, "--out", str(killed), "--executor", "ray", "--workers", "2"],
-        env={**env, "RAY_TMPDIR": str(own_ray)},
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
+    on_ray = ["--executor", "ray", "--workers", "2"]
+
+    def wait_for_records(driver: subprocess.Popen, n: int) -> None:
         deadline = time.monotonic() + 120
-        while not stored_records(killed):
-            assert driver.poll() is None and time.monotonic() < deadline, "the run ended before the kill"
+        while len(stored_records(killed)) < n:
+            assert driver.poll() is None and time.monotonic() < deadline, "the run ended before the fault"
             time.sleep(0.02)
-        driver.send_signal(signal.SIGKILL)
-        driver.wait()
+
+    # A session of its own, as a scheduler's job: SIGTERM goes to its whole group, its own Ray's processes too.
+    own = {**env, "RAY_TMPDIR": str(own_ray)}
+    driver = subprocess.Popen([TLCBENCH, *args, "--out", str(killed), *on_ray], env=own, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
+    try:
+        wait_for_records(driver, 1)
+        os.killpg(driver.pid, signal.SIGTERM)
+        _, stderr = driver.communicate(timeout=120)
     finally:
         driver.kill()
         driver.wait()
         # Its Ray outlives it in part (its agents do): end what this test started, by id.
         end_processes_using(own_ray)
         shutil.rmtree(own_ray, ignore_errors=True)
-    assert 1 <= len(stored_records(killed)) < 6, "the kill came too late to interrupt the run"
+    assert driver.returncode == 128 + signal.SIGTERM, stderr[-2000:]
+    assert stderr.rstrip().endswith(f"resume with:\n  tlcbench {' '.join(args)} --out {killed} {' '.join(on_ray)}")
+    assert 1 <= len(stored_records(killed)) < 6, "the signal came too late to interrupt the run"
+    assert {r["status"] for r in stored_records(killed)} == {"ok"}  # no episode the signal ended was stored
+
+    # On the module's Ray this time, SIGKILLed after one more record.
+    address = ["--address", ray_cluster["address"]]
+    driver = subprocess.Popen([TLCBENCH, *args, "--out", str(killed), *on_ray, *address], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        wait_for_records(driver, len(stored_records(killed)) + 1)
+    finally:
+        driver.kill()
+        driver.wait()
 
     def run(out: Path, *extra: str) -> list[dict[str, Any]]:
         done = subprocess.run(
@@ -182,7 +199,7 @@ def test_a_ray_run_whose_driver_was_killed_resumes_to_the_records_of_an_uninterr
         assert done.returncode == 0, done.stderr
         return stored_records(out)
 
-    resumed = run(killed, "--executor", "ray", "--address", ray_cluster["address"], "--workers", "2")
+    resumed = run(killed, *on_ray, *address)
     assert len(resumed) == len({r["key"] for r in resumed}) == 6  # none twice, none missing
     assert by_key(resumed) == by_key(run(local))
 
