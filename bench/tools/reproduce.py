@@ -140,8 +140,6 @@ def _train_command(recipe: Recipe, policy: str, seed: int, folder: Path, encoder
         settings |= train.overrides.get(policy, {})
     settings |= {"device": train.device, "push_to_hub": False}
     start = [f"--policy.path={settings.pop('path')}"] if "path" in settings else [f"--policy.type={lerobot_type}"]
-    if lerobot_type == "tlc_dit":
-        start.append("--policy.discover_packages_path=tlcbench.policies.tlc_dit")
     root = recipe.dataset.root if dataset.record is None else folder.parents[2] / "dataset"
     general = {
         "dataset.repo_id": dataset.repo_id,

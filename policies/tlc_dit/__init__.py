@@ -1,8 +1,9 @@
 """TLC-DiT as a LeRobot policy package (type `tlc_dit`).
 
-Importing it registers the config with LeRobot, so LeRobot's own tools find the policy::
+Importing it registers the config with LeRobot. The plugin distribution `lerobot_policy_tlc_dit` (plugins/, installed
+by `make setup`) imports it whenever LeRobot's own tools start, so they find the policy with no discover flag::
 
-    lerobot-train --policy.type=tlc_dit --policy.discover_packages_path=tlcbench.policies.tlc_dit ...
+    lerobot-train --policy.type=tlc_dit ...
 """
 
 from tlcbench.policies.tlc_dit.configuration_tlc_dit import ABLATIONS, TLCDiTConfig

@@ -1,7 +1,7 @@
 """Configuration of TLC-DiT: LeRobot's Multitask DiT plus a task-aligned local visual condition.
 
-Registered with LeRobot as policy type `tlc_dit`, so `lerobot-train --policy.type=tlc_dit
---policy.discover_packages_path=tlcbench.policies.tlc_dit ...` trains it.
+Registered with LeRobot as policy type `tlc_dit`; the installed plugin `lerobot_policy_tlc_dit` imports it when
+LeRobot starts, so `lerobot-train --policy.type=tlc_dit ...` trains it.
 """
 
 from __future__ import annotations

@@ -61,7 +61,8 @@ def test_scripted_dataset_trains_tlc_dit_and_the_checkpoint_runs(tiny_encoders: 
     assert frame["task"] == "pick up the alphabet soup and place it in the basket"
 
     output = tmp_path / "train"
-    command = [LEROBOT_TRAIN, "--policy.type=tlc_dit", "--policy.discover_packages_path=tlcbench.policies.tlc_dit",
+    # The plain command: the installed lerobot_policy_tlc_dit plugin registers the type (no discover flag).
+    command = [LEROBOT_TRAIN, "--policy.type=tlc_dit",
                "--dataset.repo_id=local/scripted-object", f"--dataset.root={dataset_dir}", f"--output_dir={output}",
                "--steps=2", "--batch_size=2", "--num_workers=0", "--wandb.enable=false",
                *tiny_tlc_dit_flags(tiny_encoders)]  # fmt: skip
