@@ -13,7 +13,9 @@ its compiled scene for all of them::
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 from tlcbench.bench.episodes import NO_PERTURBATION, EpisodeSpec, PerturbationSpec, RunSpec
@@ -23,7 +25,14 @@ from tlcbench.bench.suites.libero_plus_assets import check_assets
 from tlcbench.bench.suites.libero_plus_variants import CATEGORIES, Variant
 from tlcbench.policies.base import PolicyIdentity
 
-__all__ = ["Selection", "check_categories", "expand_official", "expand_protocol", "select_variants"]
+__all__ = [
+    "Selection",
+    "check_categories",
+    "expand_official",
+    "expand_protocol",
+    "protocol_options",
+    "select_variants",
+]
 
 
 @dataclass
@@ -47,6 +56,71 @@ def check_categories(text: str, valid: tuple[str, ...] = CATEGORIES) -> tuple[st
     if not chosen:
         raise ValueError(f"--category takes categories such as {','.join(valid[:2])}; valid: {', '.join(valid)}")
     return chosen
+
+
+def _cli_flag(name: str) -> str:
+    return f"--{name.replace('_', '-')}"
+
+
+def protocol_options(
+    suite: Any,
+    *,
+    category: str | None = None,
+    sample: int | None = None,
+    robot_init: str | None = None,
+    prompt: str | None = None,
+    assets: Path | None = None,
+    perturbed: bool = False,
+    flag: Callable[[str], str] = _cli_flag,
+) -> dict[str, Any]:
+    """The RunSpec fields of a benchmark's own options on `suite`, checked; ValueError or UnknownNameError (a
+    LookupError) in one line otherwise. `perturbed`: --perturb or --grid was given (refused on these suites);
+    `flag(field)` names an option in messages (`tlcbench run`'s `--robot-init`, lerobot-eval's `--env.robot_init`).
+
+    LIBERO-plus (an official-variant suite) takes all of them, LIBERO-PRO only category and prompt, any other
+    suite none.
+    """
+    given = {"category": category, "sample": sample, "robot_init": robot_init, "prompt": prompt}
+    perturb_flags = f"{flag('perturb')} and {flag('grid')}"
+    if hasattr(suite, "episode_perturbation"):  # LIBERO-PRO
+        plus_only = [flag(k) for k in ("sample", "robot_init") if given[k] is not None]
+        if plus_only:
+            raise ValueError(f"{', '.join(plus_only)} only apply to the official-variant suites (libero_plus_*)")
+        if perturbed:
+            raise ValueError(
+                f"suite '{suite.name}' is LIBERO-PRO's, its episodes meet its own change: leave out {perturb_flags}"
+            )
+        prompt = prompt or "clean"
+        if prompt not in suite.prompts:
+            raise UnknownNameError(f"{flag('prompt')} mode", prompt, list(suite.prompts))
+        categories = check_categories(category, suite.categories) if category is not None else None
+        return {"categories": categories, "prompt": prompt}
+    if not getattr(suite, "official", False):
+        named = [flag(k) for k, v in given.items() if v is not None]
+        if named:
+            raise ValueError(f"{', '.join(named)} only apply to the official-variant suites (libero_plus_*)")
+        return {}
+    if perturbed:
+        raise ValueError(f"suite '{suite.name}' runs LIBERO-plus's own variants: leave out {perturb_flags}")
+    from tlcbench.bench.suites.libero_plus import PROMPTS
+    from tlcbench.perturbations.liberoplus import ROBOT_INIT_MODES
+
+    robot_init, prompt = robot_init or "official", prompt or "clean"
+    if robot_init not in ROBOT_INIT_MODES:
+        raise UnknownNameError(f"{flag('robot_init')} mode", robot_init, list(ROBOT_INIT_MODES))
+    if prompt not in PROMPTS:
+        raise UnknownNameError(f"{flag('prompt')} mode", prompt, list(PROMPTS))
+    if sample is not None and sample < 1:
+        raise ValueError(f"{flag('sample')} must be at least 1, got {sample}")
+    categories = check_categories(category) if category is not None else None
+    folder = None
+    if assets is not None:
+        if not assets.is_dir():
+            raise ValueError(
+                f"{flag('liberoplus_assets')} {assets} is not a folder (an unzipped copy of LIBERO-plus's assets)"
+            )
+        folder = str(assets.resolve())
+    return {"categories": categories, "sample": sample, "robot_init": robot_init, "prompt": prompt, "assets": folder}
 
 
 def select_variants(spec: RunSpec, suite: LiberoPlusSuite) -> Selection:

@@ -197,65 +197,22 @@ def plan_run(request: RunRequest, out: Path, *, new_folder: bool = False) -> Run
 
 
 def _check_official(suite: Any, options: OfficialOptions, perturb: str, grid: str | None) -> dict[str, Any]:
-    """RunSpec fields of an official-variant suite; refuses its options on other suites."""
-    from tlcbench.bench.registry import UnknownNameError
+    """RunSpec fields of an official-variant or LIBERO-PRO suite; refuses their options on other suites."""
+    from tlcbench.bench.official import protocol_options
 
-    given = [f"--{k.replace('_', '-')}" for k, v in vars(options).items() if v is not None and k != "assets"]
-    if hasattr(suite, "episode_perturbation"):
-        return _check_protocol(suite, options, perturb, grid)
-    if not getattr(suite, "official", False):
-        if given:
-            fail(f"{', '.join(given)} only apply to the official-variant suites (libero_plus_*)")
-        return {}
-    if perturb != "none" or grid is not None:
-        fail(f"suite '{suite.name}' runs LIBERO-plus's own variants: leave out --perturb and --grid")
-    from tlcbench.bench.official import check_categories
-    from tlcbench.bench.suites.libero_plus import PROMPTS
-    from tlcbench.perturbations.liberoplus import ROBOT_INIT_MODES
-
-    robot_init, prompt = options.robot_init or "official", options.prompt or "clean"
-    if robot_init not in ROBOT_INIT_MODES:
-        fail(str(UnknownNameError("--robot-init mode", robot_init, list(ROBOT_INIT_MODES))))
-    if prompt not in PROMPTS:
-        fail(str(UnknownNameError("--prompt mode", prompt, list(PROMPTS))))
-    if options.sample is not None and options.sample < 1:
-        fail(f"--sample must be at least 1, got {options.sample}")
     try:
-        categories = check_categories(options.category) if options.category is not None else None
-    except (UnknownNameError, ValueError) as exc:
+        return protocol_options(
+            suite,
+            category=options.category,
+            sample=options.sample,
+            robot_init=options.robot_init,
+            prompt=options.prompt,
+            # Also from $TLCBENCH_LIBEROPLUS_ASSETS, so it is ignored (not refused) where no variant needs it.
+            assets=options.assets if getattr(suite, "official", False) else None,
+            perturbed=perturb != "none" or grid is not None,
+        )
+    except (ValueError, LookupError) as exc:
         fail(str(exc))
-    assets = None
-    if options.assets is not None:
-        if not options.assets.is_dir():
-            fail(f"--liberoplus-assets {options.assets} is not a folder (an unzipped copy of LIBERO-plus's assets)")
-        assets = str(options.assets.resolve())
-    return {
-        "categories": categories,
-        "sample": options.sample,
-        "robot_init": robot_init,
-        "prompt": prompt,
-        "assets": assets,
-    }
-
-
-def _check_protocol(suite: Any, options: OfficialOptions, perturb: str, grid: str | None) -> dict[str, Any]:
-    """RunSpec fields of a LIBERO-PRO suite: --prompt and --category; the LIBERO-plus-only options are refused."""
-    from tlcbench.bench.official import check_categories
-    from tlcbench.bench.registry import UnknownNameError
-
-    plus_only = [f"--{k.replace('_', '-')}" for k in ("sample", "robot_init") if getattr(options, k) is not None]
-    if plus_only:
-        fail(f"{', '.join(plus_only)} only apply to the official-variant suites (libero_plus_*)")
-    if perturb != "none" or grid is not None:
-        fail(f"suite '{suite.name}' is LIBERO-PRO's, its episodes meet its own change: leave out --perturb and --grid")
-    prompt = options.prompt or "clean"
-    if prompt not in suite.prompts:
-        fail(str(UnknownNameError("--prompt mode", prompt, list(suite.prompts))))
-    try:
-        categories = check_categories(options.category, suite.categories) if options.category is not None else None
-    except (UnknownNameError, ValueError) as exc:
-        fail(str(exc))
-    return {"categories": categories, "prompt": prompt}
 
 
 def _official_selection(spec: RunSpec, suite: Any) -> tuple[list[Any], str]:
