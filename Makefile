@@ -23,8 +23,8 @@ setup: $(STAMP) $(OPENPI_STAMP)
 $(OPENPI_STAMP): scripts/openpi_env.sh | $(STAMP)
 	scripts/openpi_env.sh $(OPENPI_ENV) && touch $@
 
-# LeRobot's plugins (plugins/*/pyproject.toml): distributions LeRobot imports by name at start-up (lerobot_policy_*).
-LEROBOT_PLUGINS := plugins/lerobot_policy_tlc_dit
+# LeRobot plugins: distributions LeRobot imports by name at start-up (lerobot_policy_*, lerobot_env_*).
+LEROBOT_PLUGINS := plugins/lerobot_policy_tlc_dit plugins/lerobot_env_tlcbench
 
 $(STAMP): pyproject.toml Makefile scripts/find_python.sh $(LEROBOT_PLUGINS:%=%/pyproject.toml)
 	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \

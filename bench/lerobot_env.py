@@ -1,0 +1,293 @@
+"""tlcbench's suites as a LeRobot env type, so that LeRobot's own eval loop runs them::
+
+    lerobot-eval --policy.path=CKPT --env.type=tlcbench --env.suite=libero_plus_spatial --env.category=camera \
+        --eval.n_episodes=1 --eval.batch_size=1
+
+The plugin distribution `lerobot_env_tlcbench` (plugins/, installed by `make setup`) imports this module when
+lerobot-eval starts, which registers `TlcbenchEnvConfig` as `--env.type=tlcbench`. Its fields are `tlcbench run`'s
+options: `suite`, `tasks` (task ids, or variant indices of a libero_plus_* suite), `perturb`/`levels`/`variants`
+(graded perturbations), `category`/`sample`/`prompt`/`robot_init`/`liberoplus_assets` (LIBERO-plus, and category and
+prompt on LIBERO-PRO), `seed`, `max_steps`, `image_size`, `cameras`; `episode_log` appends tlcbench's record of every
+episode played (perturbation parameters, instruction given, seed, variant) to a JSON-lines file.
+
+What an episode is comes from tlcbench's planner (`RunSpec.expand`) and is played by its rollout (`EpisodeRun`):
+episode k that lerobot-eval plays on a task is the k-th episode `tlcbench run` plans for that task with the same
+options (init state k, or for graded perturbations the k-th (init state, level, draw) cell; a LIBERO-plus variant is
+one task of one episode). Its env seed, fixture placement and perturbation draws follow from the run seed
+(`--env.seed`) and the episode's identity, not from lerobot-eval's `--seed` (which still seeds the policy's noise),
+so the episode starts from the same MuJoCo state and ends the same way as in `tlcbench run`. Observations are
+LeRobot's LIBERO contract (`pixels.image`, `pixels.image2`, `robot_state`), every frame rendered, and the env's
+processor is LeRobot's own `LiberoProcessorStep`: a checkpoint `--env.type=libero` evaluates is evaluated the same
+way. Importing this module builds no scene and imports no simulator.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from lerobot.configs import PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.envs.configs import LiberoEnv as LeRobotLiberoConfig
+
+if TYPE_CHECKING:
+    from tlcbench.bench.episodes import EpisodeSpec
+    from tlcbench.bench.rollout import EpisodeRun
+
+__all__ = ["ENV_TYPE", "POLICY_NAME", "LeRobotEpisodeEnv", "TlcbenchEnvConfig", "scene_start"]
+
+ENV_TYPE = "tlcbench"
+POLICY_NAME = "lerobot-eval"  # the policy of the records an episode log holds: whatever lerobot-eval was given
+# robosuite camera -> the key of LeRobot's LIBERO features (lerobot.utils.constants.LIBERO_KEY_PIXELS_*)
+CAMERA_FEATURES = {"agentview": "pixels/agentview_image", "robot0_eye_in_hand": "pixels/robot0_eye_in_hand_image"}
+
+
+def _env_flag(name: str) -> str:
+    return f"--env.{name}"
+
+
+def _task_ids(text: str) -> tuple[int, ...]:
+    """`0,3,5-9` -> (0, 3, 5, 6, 7, 8, 9)."""
+    ids: list[int] = []
+    try:
+        for token in text.split(","):
+            low, _, high = token.strip().partition("-")
+            ids.extend(range(int(low), int(high or low) + 1))
+    except ValueError:
+        raise ValueError(f"--env.tasks takes task ids such as 0,3,5-9, got '{text}'") from None
+    return tuple(ids)
+
+
+@EnvConfig.register_subclass(ENV_TYPE)
+@dataclass
+class TlcbenchEnvConfig(EnvConfig):
+    """`--env.type=tlcbench`: a tlcbench suite, its perturbations or official variants, in LeRobot's eval loop."""
+
+    suite: str = "libero_spatial"  # a tlcbench suite (`tlcbench list suites`)
+    tasks: str | None = None  # task ids, or a libero_plus_* suite's variant indices: "0,3,5-9" (default: all)
+    seed: int = 0  # the run seed of `tlcbench run --seed`: env seeds and perturbation draws follow from it
+    max_steps: int | None = None  # the step limit (default: the suite's own)
+    image_size: int = 224  # the side of every camera's square image
+    cameras: str = "agentview,robot0_eye_in_hand"  # rendered as pixels.image and pixels.image2
+    perturb: str = "none"  # graded perturbations: names or groups, `a,b` separately, `a+b` composed
+    levels: str = "1-5"  # their levels: 1-5, 3 or 1,3,5
+    variants: int = 1  # draws per perturbation and level
+    category: str | None = None  # LIBERO-plus / LIBERO-PRO: only variants of these categories (camera,robot)
+    sample: int | None = None  # LIBERO-plus: a stratified sample of this many variants
+    prompt: str | None = None  # LIBERO-plus: clean | leaky; LIBERO-PRO: clean | filename
+    robot_init: str | None = None  # LIBERO-plus: official | held
+    liberoplus_assets: str | None = None  # LIBERO-plus: an unzipped copy of its assets (light, background, _add_)
+    episode_log: str | None = None  # append tlcbench's record of each episode played to this JSON-lines file
+    fps: int = 20  # LIBERO steps at 20 Hz
+    features: dict[str, PolicyFeature] = field(default_factory=dict)
+    features_map: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        unknown = [c for c in self.camera_names if c not in CAMERA_FEATURES]
+        if unknown:
+            raise ValueError(f"--env.cameras: unknown camera(s) {unknown}; valid: {', '.join(CAMERA_FEATURES)}")
+        if self.image_size < 16:
+            raise ValueError(f"--env.image_size must be at least 16, got {self.image_size}")
+        # LeRobot's own LIBERO features at this image size, less the cameras left out.
+        libero = LeRobotLiberoConfig(
+            obs_type="pixels_agent_pos", observation_height=self.image_size, observation_width=self.image_size
+        )
+        dropped = {key for camera, key in CAMERA_FEATURES.items() if camera not in self.camera_names}
+        self.features = {k: v for k, v in libero.features.items() if k not in dropped}
+        self.features_map = {k: v for k, v in libero.features_map.items() if k not in dropped}
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        return tuple(c.strip() for c in self.cameras.split(",") if c.strip())
+
+    @property
+    def gym_kwargs(self) -> dict[str, Any]:
+        return {}
+
+    def get_env_processors(self) -> tuple[Any, Any]:
+        """LeRobot's LIBERO processors: LiberoProcessorStep (images turned 180 degrees, the 8-dim state)."""
+        from lerobot.processor import PolicyProcessorPipeline
+
+        from tlcbench.policies.libero_contract import libero_env_preprocessor
+
+        return libero_env_preprocessor(), PolicyProcessorPipeline(steps=[])
+
+    def plan(self) -> dict[str, dict[int, list[EpisodeSpec]]]:
+        """tlcbench's episodes of this config, per suite part and task, in `tlcbench run`'s order; ValueError (or
+        UnknownNameError, a LookupError) naming the option at fault."""
+        from tlcbench.bench.episodes import MAX_EPISODES, RunSpec
+        from tlcbench.bench.official import protocol_options
+        from tlcbench.bench.perturbing import parse_levels, resolve_selection
+        from tlcbench.bench.registry import SUITES
+        from tlcbench.policies.base import PolicyIdentity
+
+        suite = SUITES.get(self.suite)
+        official = getattr(suite, "official", False)
+        assets = Path(self.liberoplus_assets).expanduser() if self.liberoplus_assets is not None else None
+        fields = protocol_options(
+            suite, category=self.category, sample=self.sample, robot_init=self.robot_init, prompt=self.prompt,
+            assets=assets, perturbed=self.perturb != "none", flag=_env_flag,
+        )  # fmt: skip
+        ids = _task_ids(self.tasks) if self.tasks is not None else None
+        spec = RunSpec(
+            policy=POLICY_NAME,
+            checkpoint=None,
+            suite=self.suite,
+            tasks=None if ids is None else {part: ids for part in suite.parts},
+            # Every init state: lerobot-eval's --eval.n_episodes decides how many are played (official: one).
+            episodes=1 if official else MAX_EPISODES,
+            seed=self.seed,
+            max_steps=self.max_steps,
+            image_size=self.image_size,
+            perturbations=resolve_selection(self.perturb),
+            levels=parse_levels(self.levels),
+            variants=self.variants,
+            **fields,
+        )
+        planned: dict[str, dict[int, list[EpisodeSpec]]] = {}
+        for episode in spec.expand(suite, PolicyIdentity(POLICY_NAME)):
+            planned.setdefault(episode.suite, {}).setdefault(episode.task_id, []).append(episode)
+        if not planned:
+            raise ValueError(f"the options select no episode of suite '{self.suite}'")
+        return planned
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, Any]]:
+        """{suite part: {task id: VectorEnv of n_envs}}; sub-env i plays the task's episodes i, i + n_envs, ..."""
+        os.environ.setdefault("MUJOCO_GL", "egl")  # before robosuite is first imported (here or in a worker)
+        envs: dict[str, dict[int, Any]] = {}
+        for part, tasks in self.plan().items():
+            for task_id, specs in tasks.items():
+                factories = [
+                    partial(LeRobotEpisodeEnv, self.suite, specs, i, n_envs, self.camera_names, self.episode_log)
+                    for i in range(n_envs)
+                ]
+                envs.setdefault(part, {})[task_id] = _vector_env(factories, use_async_envs and n_envs > 1)
+        return envs
+
+
+def _vector_env(factories: list[Callable[[], gym.Env]], use_async: bool) -> Any:
+    from lerobot.envs.utils import freeze_after_episode_end
+
+    if use_async:
+        # LeRobot's own lazy async env (its LIBERO envs use it): a task's worker processes start when it runs.
+        from lerobot.envs.utils import _LazyAsyncVectorEnv
+
+        return _LazyAsyncVectorEnv(factories)
+    # Frozen after its episode: a sub-env that ended before the others is not stepped on (nor autoreset into
+    # the next episode of its task) while they finish.
+    frozen = [freeze_after_episode_end(f) for f in factories]
+    return gym.vector.SyncVectorEnv(frozen, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+
+
+def scene_start(env: Any) -> dict[str, Any]:
+    """How a LIBERO episode starts, measured on its env after reset: a digest of MuJoCo's state (time, qpos, qvel)
+    and the agentview camera's pose."""
+    import hashlib
+
+    state = np.asarray(env.sim.get_state().flatten(), dtype=np.float64)
+    camera = env.sim.model.camera_name2id("agentview")
+    return {
+        "sim_state_digest": hashlib.sha256(state.tobytes()).hexdigest()[:16],
+        "agentview_pos": [float(x) for x in env.model.cam_pos[camera]],
+        "agentview_quat": [float(x) for x in env.model.cam_quat[camera]],
+    }
+
+
+class LeRobotEpisodeEnv(gym.Env):
+    """The episodes tlcbench plans for one task, played one per reset, behind LeRobot's LIBERO gym interface.
+
+    `task_description` is the instruction the policy is given (a language perturbation's rewrite), `task` the
+    task's name, `_max_episode_steps` the step limit; `info["is_success"]` LIBERO's goal check. Reset seeds and
+    options from lerobot-eval are not used: the episode is tlcbench's (see the module docstring).
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(
+        self,
+        suite: str,
+        specs: Sequence[EpisodeSpec],
+        first: int = 0,
+        stride: int = 1,
+        cameras: tuple[str, ...] = tuple(CAMERA_FEATURES),
+        episode_log: str | None = None,
+    ) -> None:
+        from tlcbench.bench.registry import SUITES
+
+        if not specs:
+            raise ValueError("a task needs at least one episode")
+        self.specs = list(specs)
+        self._next, self._stride = first, stride
+        self.episode_log = episode_log
+        spec = self.specs[0]
+        self.suite = SUITES.get(suite)
+        assets = {"assets": spec.assets} if spec.assets is not None else {}
+        self.scene = self.suite.make_env(
+            spec.suite, spec.task_id, cameras=cameras, image_size=spec.image_size, max_steps=spec.max_steps, **assets
+        )
+        self.render_mode = "rgb_array"
+        self.task = spec.task_name
+        self.task_description = spec.instruction
+        self._max_episode_steps = spec.max_steps
+        self.observation_space = self.scene.observation_space
+        self.action_space = self.scene.action_space
+        self._run: EpisodeRun | None = None
+        self._obs: dict[str, Any] = {}  # the last observation (also after the episode ended)
+        self._episode = -1
+        self._start: dict[str, Any] = {}
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
+        from tlcbench.bench.rollout import EpisodeRun
+
+        super().reset(seed=seed)
+        self._finish()  # an episode lerobot-eval stopped stepping is logged as it stands
+        self._episode = self._next
+        self._next += self._stride
+        spec = self.specs[self._episode % len(self.specs)]
+        self._run = run = EpisodeRun(self.scene, spec, eager=True)
+        run.reset(render=True)
+        self._start = scene_start(self.scene)
+        self.task_description = run.instruction
+        self._obs = run.obs
+        return run.obs, {"is_success": False}
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+        run = self._run
+        if run is None or run.done:
+            raise RuntimeError("step() before reset() or after the episode ended")
+        run.advance(np.asarray(action), render_next=True)
+        success, self._obs = run.success, run.obs
+        truncated = run.done and not success
+        if run.done:
+            self._finish()
+        # LIBERO's reward is sparse: 1 on success.
+        info = {"is_success": success, "task": self.task, "task_id": run.spec.task_id}
+        return run.obs, float(success), success, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """The agentview frame the policy was last given (noise included), upright as LeRobot's LiberoEnv shows it."""
+        image = self._obs.get("pixels", {}).get("image")
+        return None if image is None else np.ascontiguousarray(image[::-1, ::-1])
+
+    def close(self) -> None:
+        self._finish()
+        self.scene.close()
+
+    def _finish(self) -> None:
+        run, self._run = self._run, None
+        if run is None:
+            return
+        record = run.finish()
+        if self.episode_log is None:
+            return
+        record["lerobot"] = {"task_group": run.spec.suite, "task_id": run.spec.task_id, "episode": self._episode}
+        record["start"] = self._start
+        with open(self.episode_log, "a") as log:
+            log.write(json.dumps(record) + "\n")
