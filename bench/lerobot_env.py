@@ -23,8 +23,11 @@ way. Importing this module builds no scene and imports no simulator.
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import json
 import os
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
@@ -200,6 +203,49 @@ def scene_start(env: Any) -> dict[str, Any]:
     }
 
 
+class _WarmScenes:
+    """One compiled scene per sub-env slot, kept from the task that closed it for the next task that opens it.
+
+    LeRobot builds an env per task and closes it when the task has run; tlcbench's official variants of one base
+    task share a scene (`scene_key`), as they do in a `tlcbench run` worker: the next variant then soft-resets it
+    (0.3 s) instead of compiling it again (4-9 s). Another scene closes the kept one.
+    """
+
+    def __init__(self) -> None:
+        self._kept: dict[int, tuple[tuple[Any, ...], Any]] = {}
+        self._lock = threading.Lock()
+        atexit.register(self.close)
+
+    def take(self, slot: int, scene_id: tuple[Any, ...], own: Any) -> Any:
+        """The kept scene of `slot` if it is `scene_id`'s (then `own`, never built, is dropped), else `own`."""
+        with self._lock:
+            kept = self._kept.pop(slot, None)
+        if kept is None:
+            return own
+        if kept[0] == scene_id:
+            own.close()
+            return kept[1]
+        kept[1].close()
+        return own
+
+    def keep(self, slot: int, scene_id: tuple[Any, ...], scene: Any) -> None:
+        with self._lock:
+            previous = self._kept.pop(slot, None)
+            self._kept[slot] = (scene_id, scene)
+        if previous is not None:
+            previous[1].close()
+
+    def close(self) -> None:
+        with self._lock:
+            kept, self._kept = self._kept, {}
+        for _, scene in kept.values():
+            with contextlib.suppress(Exception):  # at exit: a GL context may be gone already
+                scene.close()
+
+
+_WARM = _WarmScenes()
+
+
 class LeRobotEpisodeEnv(gym.Env):
     """The episodes tlcbench plans for one task, played one per reset, behind LeRobot's LIBERO gym interface.
 
@@ -231,7 +277,12 @@ class LeRobotEpisodeEnv(gym.Env):
         assets = {"assets": spec.assets} if spec.assets is not None else {}
         self.scene = self.suite.make_env(
             spec.suite, spec.task_id, cameras=cameras, image_size=spec.image_size, max_steps=spec.max_steps, **assets
-        )
+        )  # its simulator is built on the first reset, unless a warm one of the same scene is taken over then
+        scene_key = getattr(self.suite, "scene_key", None)
+        where = scene_key(spec.suite, spec.task_id) if scene_key is not None else (spec.suite, spec.task_id)
+        self._scene_id = (suite, where, spec.max_steps, spec.image_size, tuple(cameras), spec.assets)
+        self._slot = first
+        self._closed = False
         self.render_mode = "rgb_array"
         self.task = spec.task_name
         self.task_description = spec.instruction
@@ -248,6 +299,8 @@ class LeRobotEpisodeEnv(gym.Env):
 
         super().reset(seed=seed)
         self._finish()  # an episode lerobot-eval stopped stepping is logged as it stands
+        if self._episode < 0:
+            self.scene = _WARM.take(self._slot, self._scene_id, self.scene)
         self._episode = self._next
         self._next += self._stride
         spec = self.specs[self._episode % len(self.specs)]
@@ -277,8 +330,15 @@ class LeRobotEpisodeEnv(gym.Env):
         return None if image is None else np.ascontiguousarray(image[::-1, ::-1])
 
     def close(self) -> None:
+        """LeRobot closes a task's envs once it has run: the compiled scene stays warm for the next task."""
+        if self._closed:
+            return
+        self._closed = True
         self._finish()
-        self.scene.close()
+        if self._episode >= 0:
+            _WARM.keep(self._slot, self._scene_id, self.scene)
+        else:
+            self.scene.close()
 
     def _finish(self) -> None:
         run, self._run = self._run, None

@@ -31,10 +31,11 @@ from tlcbench.policies.tiny import TinyEncoders, save_untrained
 LEROBOT_EVAL = str(Path(sys.executable).parent / "lerobot-eval")
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
 MAX_STEPS = 10
-# The first camera variant of libero_plus_spatial in the official order (azimuth 0, yaw 2, pitch -8 deg); and a
-# LIBERO-PRO suite whose instruction is its own (the BDDL's paraphrase), two episodes (init states 0 and 1).
+# The first two camera variants of libero_plus_spatial in the official order (one scene: the second one soft-resets
+# the first one's, in lerobot-eval as in a tlcbench run worker); and a LIBERO-PRO suite whose instruction is its own
+# (the BDDL's paraphrase), two episodes (init states 0 and 1).
 CASES = {
-    "camera_variant": ({"suite": "libero_plus_spatial", "category": "camera", "tasks": "608"}, 1),
+    "camera_variants": ({"suite": "libero_plus_spatial", "category": "camera", "tasks": "608,609"}, 1),
     "libero_pro": ({"suite": "libero_spatial_lan", "tasks": "0"}, 2),
 }
 GOAL_INDICES = ",".join(map(str, [*range(41), 900]))  # what --env.tasks=0-40,900 selects
@@ -165,20 +166,25 @@ def test_lerobot_eval_plays_the_episodes_tlcbench_run_plays(
     for name, (_, n_episodes) in CASES.items():
         records, starts = ours[name]
         logged = [json.loads(line) for line in (tmp_path / name / "episodes.jsonl").read_text().splitlines()]
-        assert len(records) == len(logged) == len(starts) == n_episodes
+        tasks = list(dict.fromkeys((r["suite"], r["task_id"]) for r in records))
+        assert len(records) == len(logged) == len(starts) == n_episodes * len(tasks)
         for k, (record, theirs, start) in enumerate(zip(records, logged, starts, strict=True)):
             assert {f: theirs[f] for f in COMPARED} == {f: record[f] for f in COMPARED}, f"{name} episode {k}"
             assert theirs["start"] == start, f"{name} episode {k}: another initial state or agentview pose"
-            assert theirs["lerobot"]["episode"] == k and theirs["init_state"] == k
+            assert theirs["lerobot"]["episode"] == theirs["init_state"] == k % n_episodes
         # LeRobot's own results: one entry per task, its episodes' successes as the episodes ended.
         info = json.loads((tmp_path / name / "eval" / "eval_info.json").read_text())
-        (task,) = info["per_task"]
-        assert (task["task_group"], task["task_id"]) == (records[0]["suite"], records[0]["task_id"])
-        assert task["metrics"]["successes"] == [r["success"] for r in records]
-        assert info["overall"]["n_episodes"] == n_episodes
-        assert info["overall"]["pc_success"] == 100 * sum(r["success"] for r in records) / n_episodes
+        assert [(t["task_group"], t["task_id"]) for t in info["per_task"]] == tasks
+        for task, entry in zip(tasks, info["per_task"], strict=True):
+            assert entry["metrics"]["successes"] == [
+                r["success"] for r in records if (r["suite"], r["task_id"]) == task
+            ]
+        assert info["overall"]["n_episodes"] == len(records)
+        assert info["overall"]["pc_success"] == 100 * sum(r["success"] for r in records) / len(records)
 
-    camera = ours["camera_variant"][0][0]
-    assert camera["perturbation"]["name"] == "liberoplus_camera"
-    assert ours["camera_variant"][1][0]["agentview_quat"] != pytest.approx([0.6380177, 0.3048497, 0.3048499, 0.6380177])
+    cameras = ours["camera_variants"]
+    assert [r["perturbation"]["name"] for r in cameras[0]] == ["liberoplus_camera"] * 2
+    base_quat = pytest.approx([0.6380177, 0.3048497, 0.3048499, 0.6380177])
+    assert all(start["agentview_quat"] != base_quat for start in cameras[1])
+    assert cameras[1][0]["agentview_quat"] != cameras[1][1]["agentview_quat"]
     assert ours["libero_pro"][0][0]["perturbation"]["group"] == "language"
