@@ -214,7 +214,7 @@ class _WarmScenes:
     def __init__(self) -> None:
         self._kept: dict[int, tuple[tuple[Any, ...], Any]] = {}
         self._lock = threading.Lock()
-        atexit.register(self.close)
+        self._closes_at_exit = False
 
     def take(self, slot: int, scene_id: tuple[Any, ...], own: Any) -> Any:
         """The kept scene of `slot` if it is `scene_id`'s (then `own`, never built, is dropped), else `own`."""
@@ -229,6 +229,10 @@ class _WarmScenes:
         return own
 
     def keep(self, slot: int, scene_id: tuple[Any, ...], scene: Any) -> None:
+        if not self._closes_at_exit:
+            # Registered after robosuite's own exit handler (it terminates EGL), so this one runs first.
+            atexit.register(self.close)
+            self._closes_at_exit = True
         with self._lock:
             previous = self._kept.pop(slot, None)
             self._kept[slot] = (scene_id, scene)
