@@ -1,7 +1,7 @@
 """tlcbench's suites from LeRobot: `lerobot-eval --env.type=tlcbench` (the plugin `lerobot_env_tlcbench`) plays the
 episodes `tlcbench run` plays, and LeRobot finds both plugins (that one and `lerobot_policy_tlc_dit`) by name.
 
-The end-to-end test runs the real `lerobot-eval` console script in subprocesses, with a tiny Multitask DiT, on a
+The end-to-end test runs the real `lerobot-eval` console script in subprocesses, with a tiny TLC-DiT, on a
 LIBERO-plus official camera variant and on a LIBERO-PRO suite, next to `tlcbench run` in this process with the same
 checkpoint, and compares each episode: the MuJoCo state and agentview pose it starts from, the instruction the
 policy is given, the perturbation parameters, the steps and the success. The policy's sampling noise differs
@@ -54,21 +54,17 @@ def test_plugin_distribution_names_keep_the_underscores_lerobot_matches(distribu
     assert name == distribution and name.startswith(prefix)
 
 
-@pytest.mark.slow  # ~11 s: the subprocess imports torch and LeRobot
-def test_lerobot_discovery_registers_both_types_and_builds_no_scene() -> None:
-    code = (
-        "import sys\n"
-        "from lerobot.utils.import_utils import register_third_party_plugins\n"
-        "from lerobot.configs import PreTrainedConfig\n"
-        "from lerobot.envs.configs import EnvConfig\n"
-        "register_third_party_plugins()\n"
-        "assert 'tlc_dit' in PreTrainedConfig.get_known_choices()\n"
-        "assert 'tlcbench' in EnvConfig.get_known_choices()\n"
-        "heavy = [m for m in ('mujoco', 'robosuite', 'libero') if m in sys.modules]\n"
-        "assert not heavy, heavy\n"
-    )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
+DISCOVERY = """
+import sys
+from lerobot.utils.import_utils import register_third_party_plugins
+from lerobot.configs import PreTrainedConfig
+from lerobot.envs.configs import EnvConfig
+register_third_party_plugins()
+assert 'tlc_dit' in PreTrainedConfig.get_known_choices()
+assert 'tlcbench' in EnvConfig.get_known_choices()
+heavy = [m for m in ('mujoco', 'robosuite', 'libero') if m in sys.modules]
+assert not heavy, f'importing the plugins loaded {heavy}'
+"""
 
 
 # -- The episodes an env config plans are tlcbench run's --
@@ -140,7 +136,7 @@ def _tlcbench_run(checkpoint: Path, options: dict[str, Any], n_episodes: int, ou
 
     monkeypatch.setattr(LiberoTaskEnv, "reset", measured_reset)
     flags = [f"--{k.replace('_', '-')}={v}" for k, v in options.items()]
-    ran = CliRunner().invoke(app, ["run", "--policy", "multi_task_dit", "--checkpoint", str(checkpoint), *flags,
+    ran = CliRunner().invoke(app, ["run", "--policy", "tlc_dit", "--checkpoint", str(checkpoint), *flags,
                                    "--episodes", str(n_episodes), "--max-steps", str(MAX_STEPS), "--image-size", "64",
                                    "--out", str(out)])  # fmt: skip
     monkeypatch.setattr(LiberoTaskEnv, "reset", reset)
@@ -153,13 +149,16 @@ def _tlcbench_run(checkpoint: Path, options: dict[str, Any], n_episodes: int, ou
 def test_lerobot_eval_plays_the_episodes_tlcbench_run_plays(
     tiny_encoders: TinyEncoders, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    checkpoint = save_untrained("multi_task_dit", tmp_path / "ckpt", tiny_encoders, draw_adaln=True,
-                                n_obs_steps=2, horizon=16, n_action_steps=8)  # fmt: skip
-    # Both lerobot-evals run beside tlcbench's runs here (most of their time is importing).
+    # TLC-DiT: lerobot-eval finds its type through the policy plugin too, with no discover flag.
+    checkpoint = save_untrained("tlc_dit", tmp_path / "ckpt", tiny_encoders, draw_adaln=True)
+    # LeRobot's plugin discovery alone (both types registered, no simulator imported) and both lerobot-evals run
+    # beside tlcbench's runs here (most of their time is importing).
+    command = [sys.executable, "-c", DISCOVERY]
+    discovery = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
     evals = {name: _lerobot_eval(checkpoint, options, n, tmp_path / name) for name, (options, n) in CASES.items()}
     ours = {name: _tlcbench_run(checkpoint, options, n, tmp_path / f"run-{name}", monkeypatch)
             for name, (options, n) in CASES.items()}  # fmt: skip
-    for process in evals.values():
+    for process in [discovery, *evals.values()]:
         output, _ = process.communicate(timeout=600)
         assert process.returncode == 0, output[-3000:]
 
