@@ -382,21 +382,28 @@ class EpisodeChunks:
 
 
 def _death_cause(pool: cf.ProcessPoolExecutor) -> str:
-    """How the pool's dead workers ended, e.g. " (killed by SIGKILL: ...)", for the error records."""
-    causes = []
-    for process in list((getattr(pool, "_processes", None) or {}).values()):
-        if process.is_alive():  # also reaps a dead one, so that its exit code is known
-            continue
-        code = process.exitcode
-        if code is None or code in (0, -signal.SIGTERM):  # SIGTERM: the pool ending the others once one died
-            continue
-        if code < 0:
-            name = signal.Signals(-code).name if -code in signal.valid_signals() else f"signal {-code}"
-            why = ": the kernel's out-of-memory killer, or a kill" if -code == signal.SIGKILL else ""
-            causes.append(f"killed by {name}{why}")
-        else:
-            causes.append(f"exit code {code}")
-    return f" ({'; '.join(sorted(set(causes)))})" if causes else ""
+    """How the pool's dead workers ended, e.g. " (killed by SIGKILL: ...)", for the error records.
+
+    The pool's own thread reaps its dead workers concurrently, so an exit code may be known only a moment later:
+    asked again for up to half a second.
+    """
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    causes: set[str] = set()
+    for _ in range(5):
+        for process in processes:
+            process.join(timeout=0.1 / max(len(processes), 1))  # ended: reaped, and its exit code known
+            code = process.exitcode
+            if code is None or code in (0, -signal.SIGTERM):  # SIGTERM: the pool ending the others once one died
+                continue
+            if code < 0:
+                name = signal.Signals(-code).name if -code in signal.valid_signals() else f"signal {-code}"
+                why = ": the kernel's out-of-memory killer, or a kill" if -code == signal.SIGKILL else ""
+                causes.add(f"killed by {name}{why}")
+            else:
+                causes.add(f"exit code {code}")
+        if causes:
+            break
+    return f" ({'; '.join(sorted(causes))})" if causes else ""
 
 
 class ProcessPoolExecutor:

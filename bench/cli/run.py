@@ -91,7 +91,7 @@ def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
 
     from tlcbench.bench.cli.execution import make_executor
     from tlcbench.bench.driver import STORAGE_FULL_EXIT, DriveOutcome, build_manifest, drive, resume_command
-    from tlcbench.bench.store import EPISODES_FILE, ResultStore, StorageFullError
+    from tlcbench.bench.store import EPISODES_FILE, ResultStore, SpecMismatchError, StorageFullError
     from tlcbench.policies.base import ServerInfo
 
     run_id = uuid.uuid4().hex
@@ -104,7 +104,7 @@ def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
         plan.policy.close()
         typer.echo(f"error: {exc}; nothing was stored", err=True)
         raise typer.Exit(STORAGE_FULL_EXIT) from None
-    except (ValueError, RuntimeError, OSError) as exc:  # another run's folder, in use, or damaged
+    except (SpecMismatchError, ValueError, RuntimeError, OSError) as exc:  # another run's, in use, or damaged
         plan.policy.close()
         fail(str(exc))
     outcome = DriveOutcome()

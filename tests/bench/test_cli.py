@@ -205,6 +205,6 @@ def test_sigterm_stops_cleanly_and_names_the_command_that_resumes(tmp_path: Path
         time.sleep(0.02)
     process.send_signal(signal.SIGTERM)
     _, stderr = process.communicate(timeout=60)  # stops within a step, never hangs in the simulator
-    assert process.returncode == 130, stderr
+    assert process.returncode == 128 + signal.SIGTERM, stderr  # 143, as shells report SIGTERM
     assert stderr.rstrip().splitlines()[-1].strip() == " ".join(["tlcbench", *args])
     assert all(r["status"] == "ok" for r in records(out))
