@@ -14,6 +14,7 @@ import pytest
 
 TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
 ENV = {**os.environ, "MUJOCO_GL": "egl"}
+PLUGINS = Path(__file__).parents[1] / "plugins"
 
 
 def run_tlcbench(
@@ -49,3 +50,13 @@ def small_filesystem(where: Path, size: int) -> Iterator[Path]:
         yield where
     finally:
         subprocess.run(["umount", "-l", str(where)], check=False)
+
+
+def install_fault_plugin(site: Path) -> Path:
+    """pip-install tests/plugins/fault_plugin into the folder `site`: put it on PYTHONPATH to use its policies.
+
+    An entry point rather than a test-local class: spawned workers and Ray actors find policies by name only.
+    """
+    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target"]
+    subprocess.run([*pip, str(site), str(PLUGINS / "fault_plugin")], check=True, capture_output=True)
+    return site

@@ -1,4 +1,4 @@
-"""What the Ray tests share: the loopback environment, the fault plugin for Ray's processes, short LIBERO episodes,
+"""What the Ray tests share: the loopback environment, the fault plugin loaded here, short LIBERO episodes,
 records compared by outcome, and ending the processes a killed driver's Ray left behind."""
 
 from __future__ import annotations
@@ -7,8 +7,6 @@ import contextlib
 import importlib.util
 import os
 import signal
-import subprocess
-import sys
 import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -20,17 +18,8 @@ from tlcbench.policies.base import PolicyIdentity
 from tlcbench.reports.record_format import TIMING_FIELDS
 
 SUITE = "libero_object"
-PLUGINS = Path(__file__).parents[1] / "plugins"
 # Before Ray starts: every listener on loopback, no usage report (shared/ENVIRONMENT.md, "Ray").
 RAY_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
-
-
-def install_fault_plugin(site: Path) -> Path:
-    """pip-install tests/plugins/fault_plugin into the folder `site`: Ray's processes find its policies on
-    PYTHONPATH (this process does not: see `fault_policy`)."""
-    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target"]
-    subprocess.run([*pip, str(site), str(PLUGINS / "fault_plugin")], check=True, capture_output=True)
-    return site
 
 
 def fault_policy(site: Path, name: str) -> Any:

@@ -8,27 +8,15 @@ import json
 import os
 import signal
 import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from cli_helpers import TLCBENCH, error_line, run_tlcbench
+from cli_helpers import TLCBENCH, error_line, install_fault_plugin, run_tlcbench
 
 pytestmark = pytest.mark.slow
 
-PLUGINS = Path(__file__).parents[1] / "plugins"
 RUN = ["run", "--suite", "libero_object", "--tasks", "0", "--max-steps", "5"]
-
-
-def install_fault_plugin(target: Path) -> Path:
-    """pip-install tests/plugins/fault_plugin into `target`: put it on PYTHONPATH to use its policies.
-
-    An entry point rather than a test-local class: spawned workers and Ray actors find policies by name only.
-    """
-    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target"]
-    subprocess.run([*pip, str(target), str(PLUGINS / "fault_plugin")], check=True, capture_output=True)
-    return target
 
 
 @pytest.fixture(scope="module")

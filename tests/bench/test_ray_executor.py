@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from cli_helpers import TLCBENCH, stored_records
+from cli_helpers import TLCBENCH, install_fault_plugin, stored_records
 from ray_helpers import (
     RAY_ENV,
     SUITE,
@@ -27,7 +27,6 @@ from ray_helpers import (
     end_processes_using,
     episodes,
     fault_policy,
-    install_fault_plugin,
 )
 
 from tlcbench.bench import ray_executor

@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from ray_helpers import RAY_ENV, SUITE, Observed, by_key, episodes, fault_policy, install_fault_plugin
+from cli_helpers import install_fault_plugin
+from ray_helpers import RAY_ENV, SUITE, Observed, by_key, episodes, fault_policy
 
 from tlcbench.bench.executors import InProcessExecutor, Worker, WorkerSetup
 from tlcbench.bench.faults import RetryingExecutor
