@@ -30,6 +30,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from tlcbench.bench.change import ChangeMeter
 from tlcbench.bench.episodes import EpisodeSpec
 from tlcbench.bench.faults import OUT_OF_MEMORY_PREFIX, POLICY_ERROR_PREFIX, TIMEOUT_PREFIX, is_out_of_memory
 from tlcbench.bench.lockstep import run_lockstep
@@ -108,6 +109,8 @@ class Worker:
         self.videos = videos  # film every episode: every camera of the suite, rendered every step
         self.envs_per_worker = envs_per_worker
         self._envs: dict[int, tuple[tuple, Any]] = {}  # slot -> (what it was built for, env)
+        self._base_env: tuple[tuple, Any] | None = None  # an official variant's base task (for its measured change)
+        self.meter = ChangeMeter(self._base_env_for)
 
     def run(self, spec: EpisodeSpec, should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
         """The record of one episode; never raises for a failure of the policy or the env.
@@ -124,7 +127,15 @@ class Worker:
             self.drop_env(0)
             return error_record(spec, exc)
         guard = _PolicyGuard(self.policy)
-        record = run_episode(env, guard, spec, task, should_stop, film=self.videos)  # type: ignore[arg-type]
+        record = run_episode(
+            env,
+            guard,  # type: ignore[arg-type]
+            spec,
+            task,
+            should_stop,
+            film=self.videos,
+            meter=self.meter,
+        )
         return self._filed(0, record, guard.raised)
 
     def run_many(
@@ -157,6 +168,7 @@ class Worker:
             episode_timeout=timeout,
             timeout_record=lambda spec: error_record(spec, timeout_message(timeout or 0.0)),
             film=self.videos,
+            meter=self.meter,
         ):
             yield self._filed(slot, record, policy_failed)
 
@@ -194,6 +206,22 @@ class Worker:
             self._envs[slot] = (key, env)
         return self._envs[slot][1]
 
+    def _base_env_for(self, suite: str, task_id: int, image_size: int) -> Any:
+        """The env of a base task (kept while the episodes pair with it), with the cameras the policy reads."""
+        key = (suite, task_id, image_size)
+        if self._base_env is None or self._base_env[0] != key:
+            self._close_base_env()
+            cameras = tuple(self.policy.cameras)
+            env = SUITES.get(suite).make_env(suite, task_id, cameras=cameras, image_size=image_size)
+            self._base_env = (key, env)
+        return self._base_env[1]
+
+    def _close_base_env(self) -> None:
+        if self._base_env is not None:
+            with contextlib.suppress(Exception):
+                self._base_env[1].close()
+            self._base_env = None
+
     def warm(self, spec: EpisodeSpec) -> None:
         """Build and reset the env of every slot for `spec`'s task (so timings that follow leave the build out)."""
         for slot in range(self.envs_per_worker):
@@ -209,6 +237,7 @@ class Worker:
 
     def close(self) -> None:
         self.drop_env()
+        self._close_base_env()
         self.policy.close()
 
 

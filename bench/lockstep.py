@@ -24,6 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from tlcbench.bench.change import ChangeMeter
 from tlcbench.bench.episodes import EpisodeSpec
 from tlcbench.bench.rollout import EpisodeEnv, EpisodeInterrupted, EpisodeRun, NonFiniteActionError, note_server
 from tlcbench.policies.base import PolicyUnavailableError, TaskInfo
@@ -89,6 +90,7 @@ def run_lockstep(
     episode_timeout: float | None = None,
     timeout_record: Callable[[EpisodeSpec], dict[str, Any]] | None = None,
     film: bool = False,
+    meter: ChangeMeter | None = None,
 ) -> Iterator[tuple[int, dict[str, Any], bool]]:
     """(slot, record, the policy failed) of each episode as it ends; EpisodeInterrupted when `should_stop`.
 
@@ -105,7 +107,7 @@ def run_lockstep(
         while (spec := next_spec()) is not None:
             t0 = clock()
             try:
-                run = EpisodeRun(env_for(slot, spec), spec, film=film)
+                run = EpisodeRun(env_for(slot, spec), spec, film=film, meter=meter)
                 task = task_of(spec)
             except Exception as exc:
                 run = EpisodeRun(_NoEnv(), spec)

@@ -50,8 +50,9 @@ def resolve_selection(text: str) -> tuple[PerturbationChoice, ...]:
     if text in ("", "none"):
         return ()
     members = group_members()
-    if text == "all":
-        return tuple((name,) for names in members.values() for name in names)
+    if text == "all":  # every graded perturbation: probes (one level, a question to the policy) are asked by name
+        graded = (name for names in members.values() for name in names)
+        return tuple((name,) for name in graded if getattr(PERTURBATIONS.get(name), "graded", True))
     choices: list[PerturbationChoice] = []
     for token in text.split(","):
         parts = []

@@ -29,6 +29,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from tlcbench.bench.change import ChangeMeter, first_look, measured_change
 from tlcbench.bench.episodes import EpisodeSpec
 from tlcbench.bench.faults import OUT_OF_MEMORY_PREFIX, is_out_of_memory
 from tlcbench.bench.videos import MEDIA_KEY, EpisodeFilm
@@ -160,8 +161,17 @@ class EpisodeRun:
     ends it as an error; `finish` returns its record. `obs`, `instruction` and `steps` are what the policy needs.
     """
 
-    def __init__(self, env: EpisodeEnv, spec: EpisodeSpec, *, eager: bool = False, film: bool = False) -> None:
+    def __init__(
+        self,
+        env: EpisodeEnv,
+        spec: EpisodeSpec,
+        *,
+        eager: bool = False,
+        film: bool = False,
+        meter: ChangeMeter | None = None,
+    ) -> None:
         self.spec = spec
+        self.meter = meter
         self.record = _base_record(spec)
         self.frames = EpisodeFilm() if film else None
         self.eager = eager or film
@@ -177,13 +187,23 @@ class EpisodeRun:
         _, self.perturbation_seed, self.policy_seed = spec.seeds()
 
     def reset(self, render: bool) -> None:
-        """Perturb and reset the env; `render`: the policy reads the first observation's images."""
+        """Perturb and reset the env; `render`: the policy reads the first observation's images.
+
+        With a meter, a perturbed episode first gets its paired unperturbed first look (a reset of its own) and
+        its record the measured change (bench.change); its first frame is then rendered, read or not.
+        """
+        reference = None
+        if self.meter is not None and self.spec.perturbation.parts:
+            reference = self.meter.reference(self.spec, self.base)
         self.env = _perturbed(self.base, self.spec, self.perturbation_seed, self.record)
         t0 = time.perf_counter()
         obs, info = self.env.reset(
-            seed=self.spec.env_seed(), options={"init_state": self.spec.init_state, "render": self.eager or render}
+            seed=self.spec.env_seed(),
+            options={"init_state": self.spec.init_state, "render": self.eager or render or reference is not None},
         )
         self.sim_s += time.perf_counter() - t0
+        if reference is not None:
+            self.record["change"] = measured_change(reference[1], first_look(obs, self.base), reference[0])
         self.obs = obs
         if self.frames is not None:
             self.frames.add(obs)
@@ -238,6 +258,7 @@ def run_episode(
     *,
     eager: bool = False,
     film: bool = False,
+    meter: ChangeMeter | None = None,
 ) -> dict[str, Any]:
     """Run `spec` on `env` (built for its task) with `policy`; returns the episode record.
 
@@ -246,7 +267,7 @@ def run_episode(
     there and the reset retried forever.
     """
     stop = should_stop or _never
-    run = EpisodeRun(env, spec, eager=eager, film=film)
+    run = EpisodeRun(env, spec, eager=eager, film=film, meter=meter)
     clock = time.perf_counter
     try:
         if stop():

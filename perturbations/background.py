@@ -73,6 +73,9 @@ class SurfaceTexture(SceneEdit):
 
     group: ClassVar[str] = "background"
     surface: ClassVar[str] = ""
+    # 2: blend from 0.1 (was 0.25), so that level 1 changes a frame less than the median LIBERO-plus background
+    # variant does (measured change, docs/reproduce.md "Severity that means harm").
+    version: ClassVar[int] = 2
 
     @classmethod
     def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
@@ -85,7 +88,7 @@ class SurfaceTexture(SceneEdit):
             "severity": s,
             "pattern": str(rng.choice(PATTERNS)),
             "colors": [[float(c) for c in light], [float(c) * (1 - contrast) for c in light]],
-            "blend": 0.25 + 0.75 * s,
+            "blend": 0.1 + 0.9 * s,
             "cells": int(rng.integers(3, 13)),  # whole periods, so checkers tile on repeated textures
             "angle_deg": float(rng.uniform(0, 180)),
             "seed": int(rng.integers(2**31)),

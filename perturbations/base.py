@@ -66,6 +66,8 @@ class Perturbation(gym.Wrapper[Observation, Action, Observation, Action]):
     levels: ClassVar[tuple[int, ...]] = LEVELS
     # False for perturbations whose parameters a suite fixes (LIBERO-plus's official variants): not in --perturb.
     selectable: ClassVar[bool] = True
+    # False for a probe (perturbations.probes): one level, no severity to grade, not in `--perturb all`.
+    graded: ClassVar[bool] = True
     # Bumped whenever `draw` or `apply` changes what an episode meets: it is part of the episode key (above 1), so a
     # resumed run never files an episode of the new code under the key of the old one.
     version: ClassVar[int] = 1

@@ -300,11 +300,14 @@ class GaussianNoise(ImageCorruption):
     """
 
     name: ClassVar[str] = "gaussian_noise"
-    description: ClassVar[str] = "additive gaussian sensor noise, std 4..40% of full scale"
+    description: ClassVar[str] = "additive gaussian sensor noise, std 2..40% of full scale"
+    # 2: std from 2% (was 4%), so that level 1 changes a frame less than the median LIBERO-plus noise variant does
+    # (measured change, docs/reproduce.md "Severity that means harm").
+    version: ClassVar[int] = 2
 
     @classmethod
     def draw_strength(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
-        return {"std": _uniform(rng, level, 0.04, 0.40), "seed": _seed(rng)}
+        return {"std": _uniform(rng, level, 0.02, 0.40), "seed": _seed(rng)}
 
     def transform(self, image: np.ndarray, camera: str) -> np.ndarray:
         noise = self._rng.standard_normal(image.shape, dtype=np.float32)

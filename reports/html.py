@@ -39,11 +39,13 @@ _SECTION_TITLES = {
     "group": "Success by perturbation group (Table 3 layout)",
     "level": "Success by severity level",
     "task": "Success by task",
+    "change": "Success by measured change (pixel MAE of the first frame)",
 }
 _FIGURE_TITLES = {
     "suites": "Success per suite",
     "groups": "Success per perturbation group",
     "severity": "Success against severity",
+    "change": "Success against the measured change of what the policy saw",
 }
 
 

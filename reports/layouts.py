@@ -10,6 +10,9 @@ A layout is a pure function of the episode records (``reports.records``)::
   one ("camera+light") gets its own column when present. Unperturbed episodes are in no column.
 - ``by="level"``: a row per policy and group, a column per severity level 1..5.
 - ``by="task"``: a row per policy and task, one column.
+- ``by="change"``: a row per policy, group and source (our graded levels, or an official benchmark's variants), a
+  column per bin of the measured change of what the policy saw (``reports.change``: the largest per-camera mean
+  absolute pixel difference to the paired unperturbed episode's first frame); episodes without one are left out.
 
 The "Total (pooled)" column counts every episode of the row, so with unequal cells it is not the mean of the
 columns; the mean of the columns is a separate, optional column. Episodes with status "error" have no outcome:
@@ -24,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import PurePath
 from typing import Any, Literal
 
+from tlcbench.reports.change import change_bin, change_bins, change_size, change_source
 from tlcbench.reports.record_format import Tally, has_outcome
 from tlcbench.reports.stats import PairedChange, paired_change, wilson_interval
 
@@ -45,9 +49,9 @@ __all__ = [
     "success_layout",
 ]
 
-LayoutBy = Literal["suite", "group", "category", "level", "task"]
+LayoutBy = Literal["suite", "group", "category", "level", "task", "change"]
 # "category" is "group" under LIBERO-plus's name for it (official variants carry their category as the group).
-BY_CHOICES: tuple[LayoutBy, ...] = ("suite", "group", "category", "level", "task")
+BY_CHOICES: tuple[LayoutBy, ...] = ("suite", "group", "category", "level", "task", "change")
 POOLED = "Total (pooled)"
 MEAN = "Mean (columns)"
 UNPERTURBED = "none"  # the perturbation group of an unperturbed episode
@@ -241,6 +245,9 @@ def _place(record: Mapping[str, Any], by: LayoutBy) -> tuple[tuple[str, ...], st
         return None
     if by == "group":
         return (), _group_column(group)
+    if by == "change":
+        size = change_size(record)
+        return None if size is None else ((_group_column(group), change_source(record)), change_bin(size))
     return (_group_column(group),), f"Level {int(_field(record, 'perturbation', 'level'))}"
 
 
@@ -293,6 +300,11 @@ def success_layout(
     labels = policy_labels(records)
     placed = [(record, _checked_place(record, by)) for record in records]
     kept = [(record, where) for record, where in placed if where is not None]
+    if not kept and by == "change":
+        raise LayoutError(
+            "no perturbed episode in the records carries a measured change (`change`: recorded by tlcbench run "
+            "since the change measure was added); re-run the perturbed episodes in a new folder to get one"
+        )
     if not kept:
         raise LayoutError(
             f"no perturbed episode in the records (all have perturbation group '{UNPERTURBED}'): a by-{by} "
@@ -325,7 +337,8 @@ def success_layout(
         if reference is not None and policy != reference:
             changes = tuple(_change(buckets, policy, reference, keys, c) for c in all_columns)
         rows.append(Row(policy, keys, cells, mean, changes))
-    key_names = {"level": ("Group",), "task": ("Suite", "Task", "Task name")}.get(by, ())
+    key_names = {"level": ("Group",), "change": ("Group", "Episodes"), "task": ("Suite", "Task", "Task name")}
+    key_names = key_names.get(by, ())
     return Layout(by, key_names, all_columns, tuple(rows), by != "task", with_mean, reference, policies)
 
 
@@ -337,6 +350,10 @@ def _columns(by: LayoutBy, present: set[str], groups: Mapping[str, str]) -> list
     if by == "level":
         levels = sorted({*LEVELS, *(int(c.removeprefix("Level ")) for c in present)})
         return [f"Level {level}" for level in levels]
+    if by == "change":  # the bins from the smallest to the largest present
+        bins = change_bins()
+        used = [bins.index(c) for c in present]
+        return bins[min(used) : max(used) + 1]
     return ["Success"]
 
 
@@ -345,9 +362,9 @@ def _row_order(
 ) -> list[tuple[str, tuple[str, ...]]]:
     """(policy, keys) of the rows in table order: a block of policies per group, a block of tasks per policy."""
     rank = {policy: i for i, policy in enumerate(policies)}
-    if by == "level":  # groups in the paper's column order, the policies of a group side by side
+    if by in ("level", "change"):  # groups in the paper's column order, the policies of a group side by side
         groups = {label: i for i, label in enumerate(GROUP_COLUMNS.values())}
-        return sorted(rows, key=lambda r: (groups.get(r[1][0], len(groups)), r[1][0], rank[r[0]]))
+        return sorted(rows, key=lambda r: (groups.get(r[1][0], len(groups)), r[1], rank[r[0]]))
     if by == "task":
         return sorted(rows, key=lambda r: (rank[r[0]], r[1][0], int(r[1][1]) if r[1][1].isdigit() else -1, r[1]))
     return sorted(rows, key=lambda r: rank[r[0]])

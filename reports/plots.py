@@ -5,6 +5,7 @@ without a display::
 
     figure = severity_figure(success_layout(records, by="level"), baseline=unperturbed_baseline(records))
     save_figure(figure, Path("out/severity"))          # out/severity.png and out/severity.svg
+    figure = change_figure(change_summary(records))    # success against the measured change
     figure = success_bars_figure(success_layout(records, by="group"))
 
 Every rate is drawn with its Wilson 95% interval (a band around a line, an error bar on a bar).
@@ -14,7 +15,7 @@ from __future__ import annotations
 
 import io
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,10 +24,18 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from tlcbench.reports.change import GRADED, ChangeRow
 from tlcbench.reports.layouts import UNPERTURBED, Cell, Layout, policy_identity, policy_labels
 from tlcbench.reports.record_format import Tally
 
-__all__ = ["figure_png", "save_figure", "severity_figure", "success_bars_figure", "unperturbed_baseline"]
+__all__ = [
+    "change_figure",
+    "figure_png",
+    "save_figure",
+    "severity_figure",
+    "success_bars_figure",
+    "unperturbed_baseline",
+]
 
 FORMATS = ("png", "svg")
 _PANEL_COLUMNS = 4  # severity panels per figure row
@@ -93,6 +102,60 @@ def severity_figure(layout: Layout, baseline: Mapping[str, Cell] | None = None) 
     for ax in list(axes.flat)[len(groups) :]:
         ax.set_visible(False)
     _legend(figure, axes.flat[0])
+    return figure
+
+
+def change_figure(rows: Sequence[ChangeRow]) -> Figure:
+    """Success against the measured change of what the policy saw, a panel per group: a point per level of our
+    graded perturbations (joined, labelled L1..L5) and per severity bucket of an official benchmark's variants, at
+    the median change with its 25-75% range as a horizontal bar and the Wilson interval as a vertical one.
+
+    ``rows`` are ``reports.change.change_summary`` rows (one policy's episodes, or several pooled).
+    """
+    groups = list(dict.fromkeys(row.group for row in rows))
+    if not groups:
+        raise ValueError("no episode with a measured change to plot")
+    columns = min(_PANEL_COLUMNS, len(groups))
+    panel_rows = math.ceil(len(groups) / columns)
+    figure = Figure(figsize=(3.4 * columns, 2.9 * panel_rows + 0.6), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(panel_rows, columns, squeeze=False, sharey=True)
+    # A series per policy and source (one policy's series are labelled by source alone).
+    series = list(dict.fromkeys((row.policy, row.source) for row in rows))
+    several = len({policy for policy, _ in series}) > 1
+    styles = {s: (f"C{i % 10}", "o" if s[1] == GRADED else "s") for i, s in enumerate(series)}
+    for ax, group in zip(axes.flat, groups, strict=False):
+        for policy, source in series:
+            cells = [r for r in rows if r.group == group and (r.policy, r.source) == (policy, source)]
+            if not cells:
+                continue
+            color, marker = styles[(policy, source)]
+            label = f"{policy}: {source}" if several else source
+            x = [r.mae[1] for r in cells]
+            rates, lows, highs = _percent_band([Cell(r.n, r.successes, 0) for r in cells])
+            spread = np.array([[r.mae[1] - r.mae[0] for r in cells], [r.mae[2] - r.mae[1] for r in cells]])
+            height = np.array([np.subtract(rates, lows), np.subtract(highs, rates)])
+            ax.errorbar(x, rates, xerr=spread, yerr=height, fmt=marker, color=color, capsize=2, label=label)
+            if source == GRADED:
+                ax.plot(x, rates, color=color, linewidth=0.8, alpha=0.6)
+            for r, xi, yi in zip(cells, x, rates, strict=True):
+                ax.annotate(f"L{r.level}", (xi, yi), textcoords="offset points", xytext=(3, 3), fontsize=7, color=color)
+        ax.set_title(group.capitalize())
+        ax.set_xlabel("Pixel change of the first frame (MAE)")
+        ax.set_ylim(-2, 102)
+        ax.grid(alpha=0.3)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("Success (%)")
+    for ax in list(axes.flat)[len(groups) :]:
+        ax.set_visible(False)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    for ax in axes.flat[1 : len(groups)]:  # a source absent from the first panel still gets its legend entry
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            if label not in labels:
+                handles.append(handle)
+                labels.append(label)
+    if handles:
+        figure.legend(handles, labels, loc="outside lower center", ncols=min(4, len(labels)), frameon=False)
     return figure
 
 

@@ -243,9 +243,24 @@ def _plan_perturbations(
         if perturb != "none":
             fail("--grid chooses the perturbations itself: leave out --perturb")
     try:
-        return resolve_selection(perturb), parse_levels(levels)
+        choices, level_set = resolve_selection(perturb), parse_levels(levels)
     except (UnknownNameError, PluginLoadError, ValueError) as exc:
         fail(str(exc))
+    _check_levels(choices, level_set)
+    return choices, level_set
+
+
+def _check_levels(choices: tuple[tuple[str, ...], ...], levels: tuple[int, ...]) -> None:
+    """Every chosen perturbation has every level asked for (a probe has level 5 only)."""
+    from tlcbench.bench.registry import PERTURBATIONS
+
+    for name in dict.fromkeys(name for choice in choices for name in choice):
+        own = tuple(PERTURBATIONS.get(name).levels)
+        missing = [level for level in levels if level not in own]
+        if missing:
+            valid = ",".join(str(level) for level in own)
+            absent = ",".join(map(str, missing))
+            fail(f"perturbation '{name}' has no level {absent}; its levels: {valid} (--levels {valid})")
 
 
 def _supported_task_ids(policy: Policy, tasks: Any) -> list[int]:

@@ -100,10 +100,11 @@ def _layout(records: list[dict[str, Any]], by: LayoutBy, vs: str | None = None, 
 def table(
     runs: RunsArgument,
     by: Annotated[
-        Literal["suite", "group", "category", "level", "task"],
+        Literal["suite", "group", "category", "level", "task", "change"],
         typer.Option(
             help="Columns of suites (Table 2), perturbation groups (Table 3; 'category' for LIBERO-plus variants, "
-            "the same columns) or levels; or a row per task."
+            "the same columns), levels, or bins of the measured change of what the policy saw (pixel MAE to the "
+            "unperturbed first frame; a row per group and source); or a row per task."
         ),
     ] = "suite",
     fmt: Annotated[Literal["md", "latex", "csv"], typer.Option("--format", help="Output format.")] = "md",
@@ -162,22 +163,29 @@ def plot(
 
 
 def _layouts_for(records: list[dict[str, Any]]) -> list[LayoutBy]:
-    """The layouts the records make: by group and level only with perturbed episodes."""
+    """The layouts the records make: by group and level only with perturbed episodes, by change only with
+    records that measured it."""
     from tlcbench.reports.layouts import UNPERTURBED
 
     perturbed = any((r.get("perturbation") or {}).get("group") != UNPERTURBED for r in records)
-    return ["suite", "group", "level", "task"] if perturbed else ["suite", "task"]
+    if not perturbed:
+        return ["suite", "task"]
+    measured = any(isinstance(r.get("change"), dict) for r in records)
+    return ["suite", "group", "level", *(["change"] if measured else []), "task"]
 
 
 def _figures(records: list[dict[str, Any]], layouts: dict[LayoutBy, Layout]) -> dict[str, Any]:
     """The figures, by file stem, of the layouts given (a by-level one gains the unperturbed level 0)."""
-    from tlcbench.reports.plots import severity_figure, success_bars_figure, unperturbed_baseline
+    from tlcbench.reports.change import change_summary
+    from tlcbench.reports.plots import change_figure, severity_figure, success_bars_figure, unperturbed_baseline
 
     figures = {"suites": success_bars_figure(layouts["suite"])}
     if "group" in layouts:
         figures["groups"] = success_bars_figure(layouts["group"])
     if "level" in layouts:
         figures["severity"] = severity_figure(layouts["level"], unperturbed_baseline(records))
+    if rows := change_summary(records):
+        figures["change"] = change_figure(rows)
     return figures
 
 

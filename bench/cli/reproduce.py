@@ -34,12 +34,14 @@ def reproduce(
     from tlcbench.bench.tools.recipes import RecipeError, load_recipe
     from tlcbench.bench.tools.reproduce import (
         StageError,
+        change_outputs,
         eval_records,
         plan_stages,
         reproduction_tables,
         run_stages,
         severity_outputs,
     )
+    from tlcbench.reports.change import render_change_summary
     from tlcbench.reports.plots import save_figure
     from tlcbench.reports.reproduction import render_reproduction, render_severity
 
@@ -87,6 +89,14 @@ def reproduce(
         figures = save_figure(figure, tables_dir / "severity")
         typer.echo(f"\nSuccess (%) against severity ({tables_dir / 'severity'}.md, figure {figures[0]})\n")
         typer.echo(render_severity(table, "md"))
+    change = change_outputs(runs, tables)
+    if change is not None:
+        rows, figure = change
+        for fmt in ("md", "csv"):
+            (tables_dir / f"change.{fmt}").write_text(render_change_summary(rows, fmt))
+        figures = save_figure(figure, tables_dir / "change")
+        typer.echo(f"\nMeasured change of what the policy saw ({tables_dir / 'change'}.md, figure {figures[0]})\n")
+        typer.echo(render_change_summary(rows, "md"))
 
 
 def register(app: typer.Typer) -> None:

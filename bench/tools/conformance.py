@@ -122,7 +122,7 @@ def check_perturbation(
     """
     cls = PERTURBATIONS.get(name)
     levels = (min(cls.levels), max(cls.levels))
-    results = [r for level in levels for r in _draws(cls, level, seed)]
+    results = [r for level in dict.fromkeys(levels) for r in _draws(cls, level, seed)]
     own = env is None
     if own:
         source = SUITES.get(suite)
@@ -153,7 +153,8 @@ def check_perturbation(
         )
     )
     results.extend(_kind_checks(cls, before, strong))
-    results.append(_severity_check(cls, before, mild, strong, levels))
+    if levels[0] != levels[1]:  # a probe has one level: no severity to grade
+        results.append(_severity_check(cls, before, mild, strong, levels))
     return results
 
 

@@ -43,12 +43,14 @@ from tlcbench.bench.tools.recipes import MULTI_TASK_DIT_FAMILY, TRAINABLE, Recip
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+    from tlcbench.reports.change import ChangeRow
     from tlcbench.reports.reproduction import ReproductionTable, SeverityTable
 
 __all__ = [
     "MARKER",
     "Stage",
     "StageError",
+    "change_outputs",
     "checkpoint_of",
     "eval_records",
     "plan_stages",
@@ -431,3 +433,22 @@ def severity_outputs(
     every = [record for records in perturbed.values() for record in records]
     baseline = unperturbed_baseline([record for records in unperturbed.values() for record in records] + every)
     return table, severity_figure(success_layout(every, "level"), baseline)
+
+
+def change_outputs(runs: Runs, tables: list[ReproductionTable]) -> tuple[list[ChangeRow], Figure] | None:
+    """Our grid's and the official variants' episodes of each policy's reported seed on one axis: the measured
+    change of what the policy saw (`reports.change`), per group, source and level, as rows and a figure."""
+    from tlcbench.reports.change import change_summary
+    from tlcbench.reports.plots import change_figure
+
+    if not tables:
+        return None
+    seeds = {row.policy: row.seed for row in tables[0].rows}
+    records = [
+        record
+        for name in ("table3", "official")
+        for policy, seed in seeds.items()
+        for record in runs.get(name, {}).get(policy, {}).get(seed, [])
+    ]
+    rows = change_summary(records)
+    return (rows, change_figure(rows)) if rows else None

@@ -66,6 +66,10 @@ def outcomes(out: Path) -> dict[str, dict]:
         (["--policy", "zero", "--suite", "libero_object", "--max-steps", "0"], "--max-steps must be at least 1"),
         (["--policy", "zero", "--suite", "libero_object", "--workers", "0"], "--workers must be at least 1"),
         (["--policy", "zero", "--suite", "libero_object", "--checkpoint", "x"], "policy 'zero' takes no --checkpoint"),
+        (
+            ["--policy", "zero", "--suite", "libero_object", "--perturb", "blank_agentview", "--levels", "1-5"],
+            "perturbation 'blank_agentview' has no level 1,2,3,4; its levels: 5 (--levels 5)",
+        ),
     ],
 )
 def test_bad_input_is_one_error_line_and_creates_nothing(tmp_path: Path, args: list[str], message: str) -> None:

@@ -32,7 +32,9 @@ def test_selection_expands_groups_and_composes_with_plus() -> None:
     assert resolve_selection("noise") == tuple((n,) for n in noise)
     assert resolve_selection("camera+robot") == (("camera_pose", "robot_init"),)
     assert resolve_selection("camera_pose,camera") == (("camera_pose",),)  # no duplicates
-    assert len(resolve_selection("all")) == sum(len(v) for v in group_members().values())
+    graded = [n for group, names in group_members().items() if group != "probe" for n in names]
+    assert resolve_selection("all") == tuple((n,) for n in graded)  # probes are asked for by name
+    assert resolve_selection("probe") == (("blank_agentview",), ("blank_wrist",))
     with pytest.raises(UnknownNameError, match="did you mean 'camera'"):
         resolve_selection("camra")
     with pytest.raises(ValueError, match="two perturbations of one group"):

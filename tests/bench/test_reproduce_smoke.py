@@ -68,14 +68,19 @@ def test_smoke_runs_end_to_end_and_a_second_run_only_prints_the_tables(smoke: Re
             assert {r["policy"]["checkpoint"] for r in records} == {str(trained)}
             assert len(records) == (2 if stage.table == "table2" else 7)
     files = tables_of(out)
-    assert set(files) == {f"{name}.{fmt}" for name in ("table2", "table3", "severity") for fmt in ("md", "csv")} | {
-        "severity.png",
-        "severity.svg",
-    }
+    tables_made = ("table2", "table3", "severity", "change")
+    figures = {f"{name}.{fmt}" for name in ("severity", "change") for fmt in ("png", "svg")}
+    assert set(files) == {f"{name}.{fmt}" for name in tables_made for fmt in ("md", "csv")} | figures
     tables = {name: files[name].decode() for name in files if name.endswith(".md")}
     # Success against severity, per group: the unperturbed episodes (Table 2's) and the one level that ran.
     assert tables["severity.md"].startswith("| Model (seed) | Group | none (n) | Level 3 (n) |\n")
     assert tables["severity.md"].count("| Multitask DiT (") == 7 and tables["severity.md"] in done.stdout
+    # The measured change of the grid's episodes: a row per policy and group (a paraphrase changes no pixel).
+    change = tables["change.md"]
+    assert change.startswith("| policy | group | source | level | n | MAE median |") and change in done.stdout
+    assert (
+        change.count("| graded | 3 | 1 |") == 14 and "| language | graded | 3 | 1 | 0.0 | 0.0-0.0 | 0.000 |" in change
+    )
     for label in ("| Multitask DiT | ", "| TLC-DiT | ", "(1, 2)"):
         assert label in tables["table2.md"] and label in tables["table3.md"]
     header = tables["table3.md"].splitlines()[0]

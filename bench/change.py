@@ -1,0 +1,170 @@
+"""What a perturbation changed in what the policy saw: an episode's first observation against the first
+observation of its paired unperturbed episode (same task, init state and fixture placement, no perturbation).
+
+Per camera the policy reads, the mean absolute pixel difference (0-255, over every pixel and channel) and the
+structural similarity (SSIM: luminance, 7x7 uniform window, the usual constants K1 = 0.01 and K2 = 0.03, as
+scikit-image computes it by default; 1 = the same picture); for the robot the largest joint offset (rad) and the
+end-effector's displacement (m); for the objects the largest displacement of any object both scenes hold (m)::
+
+    meter = ChangeMeter()
+    reference = meter.reference(spec, env)           # resets `env` unperturbed (cached per paired episode)
+    ...                                              # the perturbed reset
+    record["change"] = measured_change(reference, first_look(obs, env))
+
+The record's `change` holds `pixels` {camera key: {"mae", "ssim"}}, `joints_rad`, `eef_m`, `objects_m` and
+`reference`, the variant id of the paired unperturbed episode (so a reader can find its record). The frames
+compared are those the policy reads, at the run's image size, before any flip a policy applies (a flip changes
+neither measure).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from tlcbench.bench.episodes import NO_PERTURBATION, EpisodeSpec
+from tlcbench.perturbations.scene import object_start_positions
+
+__all__ = ["ChangeMeter", "FirstLook", "first_look", "image_change", "measured_change", "ssim"]
+
+_LUMA = np.array([0.299, 0.587, 0.114])
+_WINDOW = 7
+_C1 = (0.01 * 255) ** 2
+_C2 = (0.03 * 255) ** 2
+# Unperturbed first looks a worker keeps (one per paired episode: a run's perturbed cells share few of them).
+_CACHE_SIZE = 64
+
+
+def _luminance(image: npt.NDArray[Any]) -> npt.NDArray[np.float64]:
+    pixels = np.asarray(image, dtype=np.float64)
+    return pixels @ _LUMA if pixels.ndim == 3 else pixels
+
+
+def ssim(a: npt.NDArray[Any], b: npt.NDArray[Any]) -> float:
+    """Mean structural similarity of two uint8 images (RGB: on their luminance), borders of the window cropped."""
+    from scipy.ndimage import uniform_filter
+
+    x, y = _luminance(a), _luminance(b)
+    if x.shape != y.shape:
+        raise ValueError(f"images differ in shape: {x.shape} and {y.shape}")
+
+    def mean(v: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        return np.asarray(uniform_filter(v, size=_WINDOW, mode="reflect"), dtype=np.float64)
+
+    # Sample (co)variances over the window, as scikit-image does by default.
+    n = _WINDOW * _WINDOW
+    unbiased = n / (n - 1)
+    mx, my = mean(x), mean(y)
+    vx = unbiased * (mean(x * x) - mx * mx)
+    vy = unbiased * (mean(y * y) - my * my)
+    cov = unbiased * (mean(x * y) - mx * my)
+    s = ((2 * mx * my + _C1) * (2 * cov + _C2)) / ((mx * mx + my * my + _C1) * (vx + vy + _C2))
+    pad = (_WINDOW - 1) // 2
+    return float(s[pad:-pad, pad:-pad].mean())
+
+
+def image_change(perturbed: npt.NDArray[Any], reference: npt.NDArray[Any]) -> dict[str, float]:
+    """{"mae": mean absolute difference in 0-255, "ssim": structural similarity} of two frames of one camera."""
+    a, b = np.asarray(perturbed, dtype=np.float64), np.asarray(reference, dtype=np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"frames differ in shape: {a.shape} and {b.shape}")
+    return {"mae": round(float(np.abs(a - b).mean()), 4), "ssim": round(ssim(a, b), 4)}
+
+
+@dataclass(frozen=True)
+class FirstLook:
+    """What an episode starts from, as far as its measured change needs: frames, robot, objects."""
+
+    pixels: Mapping[str, npt.NDArray[Any]]  # camera key -> frame (empty when the policy reads no camera)
+    joints: npt.NDArray[Any]
+    eef: npt.NDArray[Any]
+    objects: Mapping[str, list[float]]
+
+
+def first_look(obs: Mapping[str, Any], scene: Any) -> FirstLook:
+    """The first look of an observation (a suite's, before the policy's own processing) and its scene."""
+    robot = obs.get("robot_state", {})
+    joints = np.asarray(robot.get("joints", {}).get("pos", ()), dtype=np.float64)
+    eef = np.asarray(robot.get("eef", {}).get("pos", ()), dtype=np.float64)
+    pixels = {k: np.array(v, copy=True) for k, v in (obs.get("pixels") or {}).items()}
+    objects = object_start_positions(scene) if hasattr(scene, "movable_objects") else {}
+    return FirstLook(pixels, joints, eef, objects)
+
+
+def _largest_offset(a: npt.NDArray[Any], b: npt.NDArray[Any]) -> float | None:
+    return round(float(np.abs(a - b).max()), 5) if a.shape == b.shape and a.size else None
+
+
+def measured_change(reference: FirstLook, perturbed: FirstLook, reference_variant: str) -> dict[str, Any]:
+    """The record's `change`: `perturbed` against the unperturbed `reference` (see the module's docstring)."""
+    pixels = {
+        key: image_change(frame, reference.pixels[key])
+        for key, frame in sorted(perturbed.pixels.items())
+        if key in reference.pixels
+    }
+    eef = (
+        round(float(np.linalg.norm(perturbed.eef - reference.eef)), 5)
+        if perturbed.eef.shape == reference.eef.shape and perturbed.eef.size
+        else None
+    )
+    shared = sorted(set(perturbed.objects) & set(reference.objects))
+    moved = [float(np.linalg.norm(np.subtract(perturbed.objects[o], reference.objects[o]))) for o in shared]
+    return {
+        "pixels": pixels,
+        "joints_rad": _largest_offset(perturbed.joints, reference.joints),
+        "eef_m": eef,
+        "objects_m": round(max(moved), 5) if moved else None,
+        "reference": reference_variant,
+    }
+
+
+def paired_unperturbed(spec: EpisodeSpec) -> tuple[str, int] | None:
+    """(variant id, env seed) of the unperturbed episode `spec` pairs with; None when it has none.
+
+    A graded episode pairs with the same spec without its perturbation; an official variant with its base task's
+    episode (`official.base_variant`), whose env seed its own seeds already take (EpisodeSpec.seeds).
+    """
+    if spec.official is None:
+        base = replace(spec, perturbation=NO_PERTURBATION)
+        return base.variant, base.env_seed()
+    variant = spec.official.get("base_variant")
+    if not variant or "base_suite" not in spec.official or "base_task_id" not in spec.official:
+        return None
+    return str(variant), spec.env_seed()
+
+
+class ChangeMeter:
+    """A worker's unperturbed first looks, made on demand and kept for the episodes that pair with them.
+
+    A graded episode's reference is made on the episode's own env (its scene is the unperturbed one); an
+    official variant's on an env of its base task that `base_env(suite, task_id, image_size)` builds (a variant
+    may have a scene of its own: a layout or background variant).
+    """
+
+    def __init__(self, base_env: Callable[[str, int, int], Any] | None = None) -> None:
+        self._base_env = base_env
+        self._looks: dict[tuple[Any, ...], FirstLook] = {}
+
+    def reference(self, spec: EpisodeSpec, env: Any) -> tuple[str, FirstLook] | None:
+        """(variant id, first look) of `spec`'s paired unperturbed episode; None when it has none."""
+        paired = paired_unperturbed(spec)
+        if paired is None:
+            return None
+        variant, seed = paired
+        if spec.official is not None:
+            if self._base_env is None:
+                return None
+            env = self._base_env(str(spec.official["base_suite"]), int(spec.official["base_task_id"]), spec.image_size)
+        key = (variant, spec.init_state, spec.image_size, tuple(getattr(env, "cameras", ())))
+        look = self._looks.get(key)
+        if look is None:
+            obs, _ = env.reset(seed=seed, options={"init_state": spec.init_state, "render": True})
+            look = first_look(obs, env)
+            if len(self._looks) >= _CACHE_SIZE:
+                self._looks.pop(next(iter(self._looks)))
+            self._looks[key] = look
+        return variant, look
