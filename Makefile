@@ -11,7 +11,7 @@ export MUJOCO_GL ?= egl
 # Some machines set PYTHONDONTWRITEBYTECODE: every process would then recompile torch and lerobot (10-20 s each).
 unexport PYTHONDONTWRITEBYTECODE
 
-.PHONY: setup demo test test-fast docs lint format clean-venv
+.PHONY: setup demo test test-fast docs lint format
 
 OPENPI_ENV := .venv-openpi
 OPENPI_STAMP := $(OPENPI_ENV)/.tlcbench-openpi-pins

@@ -1,15 +1,16 @@
 """What a perturbation changed in what the policy saw: an episode's first observation against the first
-observation of its paired unperturbed episode (same task, init state and fixture placement, no perturbation).
+observation of its paired unperturbed episode: the same task and init state without the perturbation, as an
+unperturbed run with the same seed plays it (for an official variant, its base task's episode, `base_variant`).
 
 Per camera the policy reads, the mean absolute pixel difference (0-255, over every pixel and channel) and the
 structural similarity (SSIM: luminance, 7x7 uniform window, the usual constants K1 = 0.01 and K2 = 0.03, as
 scikit-image computes it by default; 1 = the same picture); for the robot the largest joint offset (rad) and the
 end-effector's displacement (m); for the objects the largest displacement of any object both scenes hold (m)::
 
-    meter = ChangeMeter()
-    reference = meter.reference(spec, env)           # resets `env` unperturbed (cached per paired episode)
+    meter = ChangeMeter(cameras=("agentview", "robot0_eye_in_hand"))
+    variant, look = meter.reference(spec, env)       # resets `env` unperturbed (cached per paired episode)
     ...                                              # the perturbed reset
-    record["change"] = measured_change(reference, first_look(obs, env))
+    record["change"] = meter.measure(look, obs, env, variant)
 
 The record's `change` holds `pixels` {camera key: {"mae", "ssim"}}, `joints_rad`, `eef_m`, `objects_m` and
 `reference`, the variant id of the paired unperturbed episode (so a reader can find its record). The frames
@@ -19,7 +20,7 @@ neither measure).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -85,12 +86,14 @@ class FirstLook:
     objects: Mapping[str, list[float]]
 
 
-def first_look(obs: Mapping[str, Any], scene: Any) -> FirstLook:
-    """The first look of an observation (a suite's, before the policy's own processing) and its scene."""
+def first_look(obs: Mapping[str, Any], scene: Any, keys: Collection[str] | None = None) -> FirstLook:
+    """The first look of an observation (a suite's, before the policy's own processing) and its scene; `keys`:
+    the camera keys kept (None: all the observation has)."""
     robot = obs.get("robot_state", {})
     joints = np.asarray(robot.get("joints", {}).get("pos", ()), dtype=np.float64)
     eef = np.asarray(robot.get("eef", {}).get("pos", ()), dtype=np.float64)
-    pixels = {k: np.array(v, copy=True) for k, v in (obs.get("pixels") or {}).items()}
+    frames = (obs.get("pixels") or {}).items()
+    pixels = {k: np.array(v, copy=True) for k, v in frames if keys is None or k in keys}
     objects = object_start_positions(scene) if hasattr(scene, "movable_objects") else {}
     return FirstLook(pixels, joints, eef, objects)
 
@@ -142,29 +145,40 @@ class ChangeMeter:
 
     A graded episode's reference is made on the episode's own env (its scene is the unperturbed one); an
     official variant's on an env of its base task that `base_env(suite, task_id, image_size)` builds (a variant
-    may have a scene of its own: a layout or background variant).
+    may have a scene of its own: a layout or background variant), only when no look of it is kept. `cameras`
+    (names) are those the policy reads: an env that renders more (a filmed run) is measured on those alone.
     """
 
-    def __init__(self, base_env: Callable[[str, int, int], Any] | None = None) -> None:
+    def __init__(
+        self, base_env: Callable[[str, int, int], Any] | None = None, cameras: tuple[str, ...] | None = None
+    ) -> None:
         self._base_env = base_env
+        self.cameras = cameras
         self._looks: dict[tuple[Any, ...], FirstLook] = {}
+
+    def _keys(self, env: Any) -> Collection[str] | None:
+        to_keys = getattr(env, "pixel_keys", None)
+        return None if self.cameras is None or to_keys is None else set(to_keys(self.cameras))
 
     def reference(self, spec: EpisodeSpec, env: Any) -> tuple[str, FirstLook] | None:
         """(variant id, first look) of `spec`'s paired unperturbed episode; None when it has none."""
         paired = paired_unperturbed(spec)
-        if paired is None:
+        if paired is None or (spec.official is not None and self._base_env is None):
             return None
         variant, seed = paired
-        if spec.official is not None:
-            if self._base_env is None:
-                return None
-            env = self._base_env(str(spec.official["base_suite"]), int(spec.official["base_task_id"]), spec.image_size)
-        key = (variant, spec.init_state, spec.image_size, tuple(getattr(env, "cameras", ())))
-        look = self._looks.get(key)
+        # The variant digest covers suite, task, init state, seed, step limit and image size.
+        look = self._looks.get((variant, self.cameras))
         if look is None:
+            if spec.official is not None and self._base_env is not None:
+                official = spec.official
+                env = self._base_env(str(official["base_suite"]), int(official["base_task_id"]), spec.image_size)
             obs, _ = env.reset(seed=seed, options={"init_state": spec.init_state, "render": True})
-            look = first_look(obs, env)
+            look = first_look(obs, env, self._keys(env))
             if len(self._looks) >= _CACHE_SIZE:
                 self._looks.pop(next(iter(self._looks)))
-            self._looks[key] = look
+            self._looks[(variant, self.cameras)] = look
         return variant, look
+
+    def measure(self, reference: FirstLook, obs: Mapping[str, Any], env: Any, variant: str) -> dict[str, Any]:
+        """The record's `change` of the perturbed first observation `obs` (on `env`) against `reference`."""
+        return measured_change(reference, first_look(obs, env, self._keys(env)), variant)

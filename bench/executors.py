@@ -110,7 +110,7 @@ class Worker:
         self.envs_per_worker = envs_per_worker
         self._envs: dict[int, tuple[tuple, Any]] = {}  # slot -> (what it was built for, env)
         self._base_env: tuple[tuple, Any] | None = None  # an official variant's base task (for its measured change)
-        self.meter = ChangeMeter(self._base_env_for)
+        self.meter = ChangeMeter(self._base_env_for, cameras=tuple(policy.cameras))
 
     def run(self, spec: EpisodeSpec, should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
         """The record of one episode; never raises for a failure of the policy or the env.
@@ -177,6 +177,7 @@ class Worker:
         if record["status"] == STATUS_ERROR:
             if record["error"].startswith(OUT_OF_MEMORY_PREFIX):
                 self.drop_env()  # free what this worker can before the retry
+                self._close_base_env()
                 gc.collect()
             elif policy_failed or record["error"] == "non-finite action":
                 record["error"] = POLICY_ERROR_PREFIX + record["error"]  # see bench.faults: never retried

@@ -127,7 +127,7 @@ class TlcbenchEnvConfig(EnvConfig):
         UnknownNameError, a LookupError) naming the option at fault."""
         from tlcbench.bench.episodes import MAX_EPISODES, RunSpec
         from tlcbench.bench.official import protocol_options
-        from tlcbench.bench.perturbing import parse_levels, resolve_selection
+        from tlcbench.bench.perturbing import check_levels, parse_levels, resolve_selection
         from tlcbench.bench.registry import SUITES
         from tlcbench.policies.base import PolicyIdentity
 
@@ -139,6 +139,8 @@ class TlcbenchEnvConfig(EnvConfig):
             assets=assets, perturbed=self.perturb != "none", flag=_env_flag,
         )  # fmt: skip
         ids = _task_ids(self.tasks) if self.tasks is not None else None
+        choices, levels = resolve_selection(self.perturb), parse_levels(self.levels)
+        check_levels(choices, levels)
         spec = RunSpec(
             policy=POLICY_NAME,
             checkpoint=None,
@@ -149,8 +151,8 @@ class TlcbenchEnvConfig(EnvConfig):
             seed=self.seed,
             max_steps=self.max_steps,
             image_size=self.image_size,
-            perturbations=resolve_selection(self.perturb),
-            levels=parse_levels(self.levels),
+            perturbations=choices,
+            levels=levels,
             variants=self.variants,
             **fields,
         )

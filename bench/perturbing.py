@@ -21,6 +21,7 @@ from tlcbench.perturbations.base import LEVELS
 __all__ = [
     "GRIDS",
     "PerturbationChoice",
+    "check_levels",
     "group_members",
     "parse_levels",
     "perturbed_reset",
@@ -71,6 +72,17 @@ def resolve_selection(text: str) -> tuple[PerturbationChoice, ...]:
             if combo not in choices:
                 choices.append(combo)
     return tuple(choices)
+
+
+def check_levels(choices: Sequence[PerturbationChoice], levels: Sequence[int]) -> None:
+    """ValueError naming a chosen perturbation that lacks a level asked for (a probe has level 5 only)."""
+    for name in dict.fromkeys(name for choice in choices for name in choice):
+        own = tuple(PERTURBATIONS.get(name).levels)
+        missing = [level for level in levels if level not in own]
+        if missing:
+            valid = ",".join(str(level) for level in own)
+            absent = ",".join(map(str, missing))
+            raise ValueError(f"perturbation '{name}' has no level {absent}; its levels: {valid} (--levels {valid})")
 
 
 def parse_levels(text: str) -> tuple[int, ...]:

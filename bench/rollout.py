@@ -14,6 +14,9 @@ Cameras render only the frames the policy will read (`policy.needs_frame`); `eag
 gives the same inputs, actions and outcome (tests/bench/test_lazy_rendering.py) at several times the cost.
 `film=True` renders every step too and hands the episode's video back under `videos.MEDIA_KEY` (bench/videos.py).
 
+With a `bench.change.ChangeMeter` (every Worker has one), a perturbed episode's record gains `change`: how much
+its perturbation changed the first observation against its paired unperturbed episode's.
+
 A policy behind a server (`policies.base.ServedPolicy`) adds `server` to the record: `wire`, `url`, `profile`,
 `metadata_digest`, `metadata` (when its JSON is at most `SERVER_METADATA_MAX_CHARS`; the manifest always has it),
 `wait_s` (time the episode spent waiting on the server) and `requests`.
@@ -29,12 +32,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from tlcbench.bench.change import ChangeMeter, first_look, measured_change
+from tlcbench.bench.change import ChangeMeter, FirstLook
 from tlcbench.bench.episodes import EpisodeSpec
 from tlcbench.bench.faults import OUT_OF_MEMORY_PREFIX, is_out_of_memory
 from tlcbench.bench.videos import MEDIA_KEY, EpisodeFilm
 from tlcbench.policies.base import Policy, ServerInfo, TaskInfo
-from tlcbench.reports.record_format import STATUS_ERROR, STATUS_OK
+from tlcbench.reports.record_format import CHANGE_KEY, STATUS_ERROR, STATUS_OK
 
 __all__ = ["EpisodeEnv", "EpisodeInterrupted", "EpisodeRun", "error_record", "note_server", "run_episode"]
 
@@ -189,21 +192,23 @@ class EpisodeRun:
     def reset(self, render: bool) -> None:
         """Perturb and reset the env; `render`: the policy reads the first observation's images.
 
-        With a meter, a perturbed episode first gets its paired unperturbed first look (a reset of its own) and
-        its record the measured change (bench.change); its first frame is then rendered, read or not.
+        With a meter, a perturbed episode first gets its paired unperturbed first look (a reset of its own, counted
+        in `sim_s`) and its record the measured change (bench.change); its first frame is then rendered, read or
+        not. A measurement that fails leaves the episode as it is, its `change` saying why.
         """
-        reference = None
-        if self.meter is not None and self.spec.perturbation.parts:
-            reference = self.meter.reference(self.spec, self.base)
         self.env = _perturbed(self.base, self.spec, self.perturbation_seed, self.record)
         t0 = time.perf_counter()
+        reference = self._reference()
         obs, info = self.env.reset(
             seed=self.spec.env_seed(),
             options={"init_state": self.spec.init_state, "render": self.eager or render or reference is not None},
         )
         self.sim_s += time.perf_counter() - t0
-        if reference is not None:
-            self.record["change"] = measured_change(reference[1], first_look(obs, self.base), reference[0])
+        if reference is not None and self.meter is not None:
+            try:
+                self.record[CHANGE_KEY] = self.meter.measure(reference[1], obs, self.base, reference[0])
+            except Exception as exc:
+                self._unmeasured(exc)
         self.obs = obs
         if self.frames is not None:
             self.frames.add(obs)
@@ -211,6 +216,19 @@ class EpisodeRun:
             self.record["perturbation"]["measured"] = info["perturbation_measured"]
         self.instruction = self.record["policy_instruction"] = info.get("instruction", self.instruction)
         self.done = self.spec.max_steps < 1
+
+    def _reference(self) -> tuple[str, FirstLook] | None:
+        if self.meter is None or not self.spec.perturbation.parts:
+            return None
+        try:
+            return self.meter.reference(self.spec, self.base)
+        except Exception as exc:  # a side measurement: the episode itself runs on (its reset resets everything)
+            self._unmeasured(exc)
+            return None
+
+    def _unmeasured(self, exc: BaseException) -> None:
+        self.record[CHANGE_KEY] = {"error": _describe(exc)}
+        print(f"warning: episode {self.record['key']}: no measured change ({_describe(exc)})", file=sys.stderr)
 
     def advance(self, action: np.ndarray, render_next: bool) -> None:
         """Step with `action`; `render_next`: the policy reads the next observation's images."""

@@ -32,6 +32,8 @@ class BlankCamera(ObservationEdit):
     @classmethod
     def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
         check_level(level)
+        if level not in cls.levels:
+            raise ValueError(f"{cls.name} has level 5 only (nothing of the picture is left), got {level}")
         return {"cameras": list(cls.blanked)}
 
     def transform(self, image: npt.NDArray[np.uint8], camera: str) -> npt.NDArray[np.uint8]:

@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from tlcbench.reports.record_format import has_outcome
+from tlcbench.reports.record_format import CHANGE_KEY, has_outcome
 from tlcbench.reports.stats import wilson_interval
 
 __all__ = [
@@ -44,7 +44,7 @@ GRADED = "graded"  # the source of an episode of tlcbench's own graded levels
 
 def change_size(record: Mapping[str, Any], measure: Measure = "mae") -> float | None:
     """The episode's size of change (the largest over its cameras); None without a measured change."""
-    change = record.get("change")
+    change = record.get(CHANGE_KEY)
     if not isinstance(change, Mapping):
         return None
     cameras = [c for c in (change.get("pixels") or {}).values() if isinstance(c, Mapping)]
@@ -141,15 +141,15 @@ def render_change_summary(rows: Sequence[ChangeRow], fmt: Literal["md", "csv"]) 
     """Per policy, group, source and level: the median size of change (MAE, its quartiles; 1 - SSIM) and the
     success."""
     header = [
-        "policy",
-        "group",
-        "source",
-        "level",
+        "Policy",
+        "Group",
+        "Source",
+        "Level",
         "n",
         "MAE median",
         "MAE 25-75%",
         "1-SSIM median",
-        "success (%)",
+        "Success (%)",
         "Wilson 95%",
     ]
     lines = []

@@ -302,8 +302,9 @@ def success_layout(
     kept = [(record, where) for record, where in placed if where is not None]
     if not kept and by == "change":
         raise LayoutError(
-            "no perturbed episode in the records carries a measured change (`change`: recorded by tlcbench run "
-            "since the change measure was added); re-run the perturbed episodes in a new folder to get one"
+            "no perturbed episode in the records carries a measured change of a camera image (`change`: recorded "
+            "by tlcbench run since the change measure was added, for policies that read a camera); a run from "
+            "before it gets one when its perturbed episodes are run again in a new folder"
         )
     if not kept:
         raise LayoutError(
@@ -337,8 +338,8 @@ def success_layout(
         if reference is not None and policy != reference:
             changes = tuple(_change(buckets, policy, reference, keys, c) for c in all_columns)
         rows.append(Row(policy, keys, cells, mean, changes))
-    key_names = {"level": ("Group",), "change": ("Group", "Episodes"), "task": ("Suite", "Task", "Task name")}
-    key_names = key_names.get(by, ())
+    names = {"level": ("Group",), "change": ("Group", "Source"), "task": ("Suite", "Task", "Task name")}
+    key_names = names.get(by, ())
     return Layout(by, key_names, all_columns, tuple(rows), by != "task", with_mean, reference, policies)
 
 

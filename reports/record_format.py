@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "CHANGE_KEY",
     "EPISODES_FILE",
     "FRAMES_DIR",
     "MANIFEST_FILE",
@@ -81,6 +82,10 @@ RECORD_FIELDS = (
 # An optional field: why a filmed episode has no video or first frame on disk (e.g. the disk was full); a report
 # links only files that exist, and every media file is written whole or not at all.
 MEDIA_MISSING = "media_missing"
+
+# An optional field of a perturbed episode: how much its perturbation changed what the policy saw against its paired
+# unperturbed episode (bench/change.py writes it, reports/change.py reads it); {"error": ...} when it failed.
+CHANGE_KEY = "change"
 
 # Fields that differ between two runs of the same episode (which invocation, how long it took): all others are equal.
 TIMING_FIELDS = ("run_id", "wall_s", "sim_s", "policy_s")

@@ -66,7 +66,8 @@ def _list_perturbations() -> None:
     for group, names in members.items():
         for name in names:
             cls = PERTURBATIONS.get(name)
-            levels = f"{min(cls.levels)}-{max(cls.levels)}"
+            low, high = min(cls.levels), max(cls.levels)
+            levels = str(low) if low == high else f"{low}-{high}"
             rows.append((group, name, levels, cls.description or _first_line(cls.__doc__)))
     widths = [max(len(r[i]) for r in rows) for i in range(3)]
     for row in rows:

@@ -232,7 +232,7 @@ def _official_selection(spec: RunSpec, suite: Any) -> tuple[list[Any], str]:
 def _plan_perturbations(
     perturb: str, levels: str, variants: int, grid: str | None
 ) -> tuple[tuple[tuple[str, ...], ...], tuple[int, ...]]:
-    from tlcbench.bench.perturbing import GRIDS, parse_levels, resolve_selection
+    from tlcbench.bench.perturbing import GRIDS, check_levels, parse_levels, resolve_selection
     from tlcbench.bench.registry import PluginLoadError, UnknownNameError
 
     if variants < 1:
@@ -244,23 +244,10 @@ def _plan_perturbations(
             fail("--grid chooses the perturbations itself: leave out --perturb")
     try:
         choices, level_set = resolve_selection(perturb), parse_levels(levels)
+        check_levels(choices, level_set)
     except (UnknownNameError, PluginLoadError, ValueError) as exc:
         fail(str(exc))
-    _check_levels(choices, level_set)
     return choices, level_set
-
-
-def _check_levels(choices: tuple[tuple[str, ...], ...], levels: tuple[int, ...]) -> None:
-    """Every chosen perturbation has every level asked for (a probe has level 5 only)."""
-    from tlcbench.bench.registry import PERTURBATIONS
-
-    for name in dict.fromkeys(name for choice in choices for name in choice):
-        own = tuple(PERTURBATIONS.get(name).levels)
-        missing = [level for level in levels if level not in own]
-        if missing:
-            valid = ",".join(str(level) for level in own)
-            absent = ",".join(map(str, missing))
-            fail(f"perturbation '{name}' has no level {absent}; its levels: {valid} (--levels {valid})")
 
 
 def _supported_task_ids(policy: Policy, tasks: Any) -> list[int]:

@@ -153,7 +153,8 @@ def plot(
     _, records = _load(runs, suite, None)
     if out.exists() and not out.is_dir():
         fail(f"--out {out} is a file; the figures need a folder")
-    figures = _figures(records, {by: _layout(records, by) for by in _layouts_for(records) if by != "task"})
+    shown = [by for by in _layouts_for(records) if by not in ("task", "change")]  # the change figure needs no layout
+    figures = _figures(records, {by: _layout(records, by) for by in shown})
     try:
         for name, figure in figures.items():
             for path in save_figure(figure, out / name):
@@ -165,12 +166,13 @@ def plot(
 def _layouts_for(records: list[dict[str, Any]]) -> list[LayoutBy]:
     """The layouts the records make: by group and level only with perturbed episodes, by change only with
     records that measured it."""
+    from tlcbench.reports.change import change_size
     from tlcbench.reports.layouts import UNPERTURBED
 
     perturbed = any((r.get("perturbation") or {}).get("group") != UNPERTURBED for r in records)
     if not perturbed:
         return ["suite", "task"]
-    measured = any(isinstance(r.get("change"), dict) for r in records)
+    measured = any(change_size(r) is not None for r in records)  # a policy that reads no camera measures none
     return ["suite", "group", "level", *(["change"] if measured else []), "task"]
 
 

@@ -13,7 +13,7 @@ written back and edited textures restored first, so an episode starts exactly as
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -275,6 +275,10 @@ class LiberoTaskEnv(gym.Env):
 
     def forward(self) -> None:
         self.sim.forward()
+
+    def pixel_keys(self, cameras: Iterable[str]) -> list[str]:
+        """The keys under `pixels` of these cameras' images (agentview: image, robot0_eye_in_hand: image2)."""
+        return [CAMERA_KEYS[c] for c in cameras]
 
     def camera_names(self) -> list[str]:
         return list(self.sim.model.camera_names)

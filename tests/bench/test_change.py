@@ -63,10 +63,13 @@ def test_graded_episodes_carry_what_changed_against_their_unperturbed_pair() -> 
         by_name = {r["perturbation"]["name"]: r for r in (worker.run(spec) for spec in specs)}
         # The unperturbed first frame, as the paired episode renders it.
         variant, seed = paired_unperturbed(specs[0])
-        env = worker._env_for(0, unperturbed[0])
-        obs, _ = env.reset(seed=seed, options={"init_state": 0, "render": True})
     finally:
         worker.close()
+    env = suite.make_env("libero_object", 0, cameras=policy.cameras, image_size=SIZE)
+    try:
+        obs, _ = env.reset(seed=seed, options={"init_state": 0, "render": True})
+    finally:
+        env.close()
     assert "change" not in plain and all(r["status"] == "ok" for r in by_name.values())
     assert variant == plain["variant"]
     assert {r["change"]["reference"] for r in by_name.values()} == {plain["variant"]}

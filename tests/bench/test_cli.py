@@ -116,9 +116,12 @@ def test_list_suites_policies_and_perturbations(tmp_path: Path) -> None:
     assert perturbations.returncode == 0
     rows = [line.split()[:3] for line in perturbations.stdout.splitlines()[1:]]
     groups = [group for group, _, _ in rows]
-    # the paper's Table 3 order; every perturbation graded 1..5
-    assert list(dict.fromkeys(groups)) == ["camera", "robot", "language", "light", "background", "noise", "layout"]
+    # the paper's Table 3 order, every perturbation graded 1..5; then the probes, level 5 only
+    assert list(dict.fromkeys(groups)) == [
+        "camera", "robot", "language", "light", "background", "noise", "layout", "probe"
+    ]  # fmt: skip
     assert ["noise", "glass_blur", "1-5"] in rows and ["robot", "robot_init", "1-5"] in rows
+    assert ["probe", "blank_agentview", "5"] in rows
 
     unknown = tlcbench("list", "suite", cwd=tmp_path)
     assert unknown.returncode == 2

@@ -25,7 +25,7 @@ from typer.testing import CliRunner
 from tlcbench.bench.cli import app
 from tlcbench.bench.cli.planning import RunRequest, plan_run
 from tlcbench.bench.lerobot_env import TlcbenchEnvConfig, scene_start
-from tlcbench.bench.suites.libero import LiberoTaskEnv
+from tlcbench.bench.rollout import EpisodeRun
 from tlcbench.policies.tiny import TinyEncoders, save_untrained
 
 LEROBOT_EVAL = str(Path(sys.executable).parent / "lerobot-eval")
@@ -125,21 +125,21 @@ def _lerobot_eval(checkpoint: Path, options: dict[str, Any], n_episodes: int, ou
 
 
 def _tlcbench_run(checkpoint: Path, options: dict[str, Any], n_episodes: int, out: Path, monkeypatch: Any) -> Any:
-    """`tlcbench run` in this process; returns its records and how each episode started (measured after reset)."""
+    """`tlcbench run` in this process; returns its records and how each episode started (measured after its reset:
+    the worker's unperturbed references for the measured change are resets too, but no episode's)."""
     starts: list[dict[str, Any]] = []
-    reset = LiberoTaskEnv.reset
+    reset = EpisodeRun.reset
 
-    def measured_reset(env: LiberoTaskEnv, **kwargs: Any) -> Any:
-        result = reset(env, **kwargs)
-        starts.append(scene_start(env))
-        return result
+    def measured_reset(run: EpisodeRun, render: bool) -> None:
+        reset(run, render)
+        starts.append(scene_start(run.base))
 
-    monkeypatch.setattr(LiberoTaskEnv, "reset", measured_reset)
+    monkeypatch.setattr(EpisodeRun, "reset", measured_reset)
     flags = [f"--{k.replace('_', '-')}={v}" for k, v in options.items()]
     ran = CliRunner().invoke(app, ["run", "--policy", "tlc_dit", "--checkpoint", str(checkpoint), *flags,
                                    "--episodes", str(n_episodes), "--max-steps", str(MAX_STEPS), "--image-size", "64",
                                    "--out", str(out)])  # fmt: skip
-    monkeypatch.setattr(LiberoTaskEnv, "reset", reset)
+    monkeypatch.setattr(EpisodeRun, "reset", reset)
     assert ran.exit_code == 0, ran.output
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     return records, starts

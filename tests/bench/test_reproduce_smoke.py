@@ -77,7 +77,7 @@ def test_smoke_runs_end_to_end_and_a_second_run_only_prints_the_tables(smoke: Re
     assert tables["severity.md"].count("| Multitask DiT (") == 7 and tables["severity.md"] in done.stdout
     # The measured change of the grid's episodes: a row per policy and group (a paraphrase changes no pixel).
     change = tables["change.md"]
-    assert change.startswith("| policy | group | source | level | n | MAE median |") and change in done.stdout
+    assert change.startswith("| Policy | Group | Source | Level | n | MAE median |") and change in done.stdout
     assert (
         change.count("| graded | 3 | 1 |") == 14 and "| language | graded | 3 | 1 | 0.0 | 0.0-0.0 | 0.000 |" in change
     )

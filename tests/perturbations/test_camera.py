@@ -11,8 +11,9 @@ def test_changes_agentview_only_and_physics_stays_identical(spatial_env, rollout
     plain, _, plain_states = rollout(spatial_env)
     params = CameraPose.draw(np.random.default_rng(1), level=3)
     moved, info, moved_states = rollout(CameraPose(spatial_env, params))
-    assert np.abs(moved[0]["pixels"]["image"].astype(int) - plain[0]["pixels"]["image"]).mean() > 10
     for a, b in zip(plain, moved, strict=True):
+        # The view holds for the whole episode, not only its first frame.
+        assert np.abs(b["pixels"]["image"].astype(int) - a["pixels"]["image"]).mean() > 10
         np.testing.assert_array_equal(a["pixels"]["image2"], b["pixels"]["image2"])  # the wrist camera stays
     for a, b in zip(plain_states, moved_states, strict=True):
         np.testing.assert_array_equal(a, b)

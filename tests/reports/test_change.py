@@ -62,7 +62,7 @@ def test_the_size_of_change_is_the_largest_over_the_cameras_and_bins_are_labelle
 
 def test_by_change_is_a_row_per_group_and_source_with_the_bins_present() -> None:
     layout = success_layout(RECORDS, "change")
-    assert layout.key_names == ("Group", "Episodes")
+    assert layout.key_names == ("Group", "Source")
     assert layout.columns == ("10-20", "20-30", "30-40", "40-60", POOLED)
     rows = {row.keys: row for row in layout.rows}
     assert list(rows) == [("Camera", "graded"), ("Camera", "libero_plus"), ("Robot", "graded")]
@@ -92,7 +92,7 @@ def test_the_summary_gives_median_change_and_success_per_level_and_the_figure_dr
     assert rows[1].ssim_distance == pytest.approx(0.9)
     table = render_change_summary(rows, "md")
     assert "| act | camera | libero_plus | 1 | 2 | 30.0 | 29.5-30.5 | 0.500 | 0.0 |" in table
-    assert render_change_summary(rows, "csv").splitlines()[0].startswith("policy,group,source,level,n,MAE median")
+    assert render_change_summary(rows, "csv").splitlines()[0].startswith("Policy,Group,Source,Level,n,MAE median")
     figure = change_figure(rows)
     assert [ax.get_title() for ax in figure.axes if ax.get_visible()] == ["Camera", "Robot"]
 
@@ -104,7 +104,7 @@ def test_table_by_change_from_the_command_line(tmp_path: Path) -> None:
     result = tlcbench("table", measured_run, "--by", "change")
     assert result.exit_code == 0, result.output
     assert result.stdout.splitlines()[0] == (
-        "| Policy | Group | Episodes | 10-20 | 20-30 | 30-40 | 40-60 | Total (pooled) | Errors |"
+        "| Policy | Group | Source | 10-20 | 20-30 | 30-40 | 40-60 | Total (pooled) | Errors |"
     )
     (old_run,) = write_runs(tmp_path / "old", [{k: v for k, v in r.items() if k != "change"} for r in RECORDS])
     assert "carries a measured change" in error_line(tlcbench("table", old_run, "--by", "change"))
