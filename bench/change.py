@@ -1,6 +1,7 @@
 """What a perturbation changed in what the policy saw: an episode's first observation against the first
-observation of its paired unperturbed episode: the same task and init state without the perturbation, as an
-unperturbed run with the same seed plays it (for an official variant, its base task's episode, `base_variant`).
+observation of its paired unperturbed episode: the same task and init state without the perturbation (for an
+official variant, its base task's episode, `base_variant`), reset with the episode's own env seed so that the
+change is the perturbation's alone (see `paired_unperturbed`).
 
 Per camera the policy reads, the mean absolute pixel difference (0-255, over every pixel and channel) and the
 structural similarity (SSIM: luminance, 7x7 uniform window, the usual constants K1 = 0.01 and K2 = 0.03, as
@@ -126,14 +127,16 @@ def measured_change(reference: FirstLook, perturbed: FirstLook, reference_varian
 
 
 def paired_unperturbed(spec: EpisodeSpec) -> tuple[str, int] | None:
-    """(variant id, env seed) of the unperturbed episode `spec` pairs with; None when it has none.
+    """(variant id of the unperturbed episode `spec` pairs with, env seed of its reference); None without one.
 
     A graded episode pairs with the same spec without its perturbation; an official variant with its base task's
-    episode (`official.base_variant`), whose env seed its own seeds already take (EpisodeSpec.seeds).
+    episode (`official.base_variant`). The reference is reset with the episode's own env seed: an official
+    variant's is its base episode's (EpisodeSpec.seeds), and a graded one keeps its own fixture placement (LIBERO
+    places fixtures from the seed, so the paired episode's first frame can differ by a few pixel values in
+    libero_spatial and libero_goal): the change is the perturbation's alone.
     """
     if spec.official is None:
-        base = replace(spec, perturbation=NO_PERTURBATION)
-        return base.variant, base.env_seed()
+        return replace(spec, perturbation=NO_PERTURBATION).variant, spec.env_seed()
     variant = spec.official.get("base_variant")
     if not variant or "base_suite" not in spec.official or "base_task_id" not in spec.official:
         return None
@@ -166,8 +169,9 @@ class ChangeMeter:
         if paired is None or (spec.official is not None and self._base_env is None):
             return None
         variant, seed = paired
-        # The variant digest covers suite, task, init state, seed, step limit and image size.
-        look = self._looks.get((variant, self.cameras))
+        # The variant digest covers suite, task, init state, run seed, step limit and image size.
+        key = (variant, seed, self.cameras)
+        look = self._looks.get(key)
         if look is None:
             if spec.official is not None and self._base_env is not None:
                 official = spec.official
@@ -176,7 +180,7 @@ class ChangeMeter:
             look = first_look(obs, env, self._keys(env))
             if len(self._looks) >= _CACHE_SIZE:
                 self._looks.pop(next(iter(self._looks)))
-            self._looks[(variant, self.cameras)] = look
+            self._looks[key] = look
         return variant, look
 
     def measure(self, reference: FirstLook, obs: Mapping[str, Any], env: Any, variant: str) -> dict[str, Any]:

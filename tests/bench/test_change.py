@@ -61,8 +61,9 @@ def test_graded_episodes_carry_what_changed_against_their_unperturbed_pair() -> 
     try:
         plain = worker.run(unperturbed[0])
         by_name = {r["perturbation"]["name"]: r for r in (worker.run(spec) for spec in specs)}
-        # The unperturbed first frame, as the paired episode renders it.
-        variant, seed = paired_unperturbed(specs[0])
+        # The unperturbed first frame the blank episode is measured against.
+        blank_spec = next(s for s in specs if s.perturbation.name == "blank_agentview")
+        variant, seed = paired_unperturbed(blank_spec)
     finally:
         worker.close()
     env = suite.make_env("libero_object", 0, cameras=policy.cameras, image_size=SIZE)
