@@ -35,6 +35,8 @@ def _planned(folder: Path) -> dict[str, Any]:
     fields["tasks"] = {part: tuple(ids) for part, ids in (fields.get("tasks") or {}).items()} or None
     fields["perturbations"] = tuple(tuple(c) for c in fields.get("perturbations", ()))
     fields["levels"] = tuple(fields.get("levels", (1, 2, 3, 4, 5)))
+    if fields.get("categories") is not None:
+        fields["categories"] = tuple(fields["categories"])
     run = RunSpec(**{**fields, "policy": "zero", "checkpoint": None})
     return {s.variant: s for s in run.expand(SUITES.get(run.suite), ZeroPolicy().identity)}
 
@@ -64,6 +66,9 @@ def main() -> None:
     parser.add_argument("--official-count", type=int, default=4, help="official variants shown: spread by change")
     parser.add_argument("--init-state", type=int, default=0)
     parser.add_argument("--camera", default="image")
+    parser.add_argument(
+        "--no-official-outcomes", action="store_true", help="the official run is of another policy: no outcomes"
+    )
     args = parser.parse_args()
 
     import matplotlib
@@ -100,11 +105,12 @@ def main() -> None:
                 r = chosen[i]
                 name = r["official"]["variant"]
                 view = name.split("_view_")[-1].split("_initstate")[0] if "_view_" in name else name[-24:]
-                cells.append((f"LIBERO-plus {view}", r, specs[r["variant"]]))
+                shown_record = {k: v for k, v in r.items() if k != "success"} if args.no_official_outcomes else r
+                cells.append((f"LIBERO-plus {view}", shown_record, specs[r["variant"]]))
     shown = ([base] if base else []) + cells
     if not shown:
         raise SystemExit("no episode matches: check --group, --init-state and the run folders")
-    figure, axes = plt.subplots(1, len(shown), figsize=(2.1 * len(shown), 2.6), squeeze=False)
+    figure, axes = plt.subplots(1, len(shown), figsize=(2.2 * len(shown), 2.9), squeeze=False)
     for ax, (label, record, spec) in zip(axes[0], shown, strict=True):
         ax.imshow(_first_frame(spec, args.camera))
         ax.set_xticks([])
@@ -115,7 +121,7 @@ def main() -> None:
             lines.append(f"MAE {c['mae']:.1f}, SSIM {c['ssim']:.2f}")
         if "success" in record:
             lines.append("success" if record["success"] else f"failure ({record['steps']} steps)")
-        ax.set_title("\n".join(lines), fontsize=7)
+        ax.set_title("\n".join(lines), fontsize=6.5)
     figure.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(args.out, dpi=130)
