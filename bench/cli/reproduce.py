@@ -11,8 +11,10 @@ also success against severity (`severity.md|csv|png|svg`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -42,7 +44,6 @@ def reproduce(
         severity_outputs,
     )
     from tlcbench.reports.change import render_change_summary
-    from tlcbench.reports.plots import save_figure
     from tlcbench.reports.reproduction import render_reproduction, render_severity
 
     try:
@@ -84,19 +85,23 @@ def reproduce(
     severity = severity_outputs(plan, runs, tables)
     if severity is not None:
         table, figure = severity
-        for fmt in ("md", "csv"):
-            (tables_dir / f"severity.{fmt}").write_text(render_severity(table, fmt))
-        figures = save_figure(figure, tables_dir / "severity")
-        typer.echo(f"\nSuccess (%) against severity ({tables_dir / 'severity'}.md, figure {figures[0]})\n")
-        typer.echo(render_severity(table, "md"))
+        _write(tables_dir, "severity", "Success (%) against severity", partial(render_severity, table), figure)
     change = change_outputs(runs, tables)
     if change is not None:
         rows, figure = change
-        for fmt in ("md", "csv"):
-            (tables_dir / f"change.{fmt}").write_text(render_change_summary(rows, fmt))
-        figures = save_figure(figure, tables_dir / "change")
-        typer.echo(f"\nMeasured change of what the policy saw ({tables_dir / 'change'}.md, figure {figures[0]})\n")
-        typer.echo(render_change_summary(rows, "md"))
+        title = "Measured change of what the policy saw"
+        _write(tables_dir, "change", title, partial(render_change_summary, rows), figure)
+
+
+def _write(tables_dir: Path, stem: str, title: str, render: Callable[[str], str], figure: Any) -> None:
+    """`<stem>.md`, `.csv` and the figure (PNG, SVG) in `tables_dir`; the markdown printed under `title`."""
+    from tlcbench.reports.plots import save_figure
+
+    for fmt in ("md", "csv"):
+        (tables_dir / f"{stem}.{fmt}").write_text(render(fmt))
+    figures = save_figure(figure, tables_dir / stem)
+    typer.echo(f"\n{title} ({tables_dir / stem}.md, figure {figures[0]})\n")
+    typer.echo(render("md"))
 
 
 def register(app: typer.Typer) -> None:
