@@ -37,7 +37,7 @@ _LUMA = np.array([0.299, 0.587, 0.114])
 _WINDOW = 7
 _C1 = (0.01 * 255) ** 2
 _C2 = (0.03 * 255) ** 2
-# Unperturbed first looks a worker keeps (one per paired episode: a run's perturbed cells share few of them).
+# Unperturbed first looks of official base episodes a worker keeps (each serves every variant of its base task).
 _CACHE_SIZE = 64
 
 
@@ -178,9 +178,11 @@ class ChangeMeter:
                 env = self._base_env(str(official["base_suite"]), int(official["base_task_id"]), spec.image_size)
             obs, _ = env.reset(seed=seed, options={"init_state": spec.init_state, "render": True})
             look = first_look(obs, env, self._keys(env))
-            if len(self._looks) >= _CACHE_SIZE:
-                self._looks.pop(next(iter(self._looks)))
-            self._looks[key] = look
+            # A graded episode's look (its own seed) serves it alone; an official one every variant of its base.
+            if spec.official is not None:
+                if len(self._looks) >= _CACHE_SIZE:
+                    self._looks.pop(next(iter(self._looks)))
+                self._looks[key] = look
         return variant, look
 
     def measure(self, reference: FirstLook, obs: Mapping[str, Any], env: Any, variant: str) -> dict[str, Any]:
