@@ -30,11 +30,11 @@ LONGEST_FIRST = (
     "test_perf.py",  # 144
     "test_faults.py",  # ~110: + memory exhausted twice, two runs on one folder; the hung worker's timeout 40 -> 15 s
     "test_durability.py",  # ~110: + preempted (SIGTERM then SIGKILL), a full disk (tmpfs), a damaged log salvaged
+    "test_remote_vlaeval.py",  # ~85: vla-eval's own LeRobot bridge (~50), a LIBERO run of 2 episodes (22-24)
     "test_lerobot_parity.py",  # 81
     "test_cli.py",  # 61
     "test_lerobot_env.py",  # ~55: two lerobot-evals and LeRobot's plugin discovery beside two tlcbench runs (44)
     "test_remote_openpi.py",  # ~40
-    "test_remote_vlaeval.py",  # ~30-35: one LIBERO run of 2 episodes in lockstep (22-24), its resume, a refused one
     "test_ray_faults.py",  # ~18: a two-node Ray cluster (7), a node removed mid-episode (9)
 )
 

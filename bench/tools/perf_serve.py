@@ -2,7 +2,9 @@
 
 remote: one worker's episodes per hour with the policy in process against the same policy behind a loopback
         `tlcbench serve` (tlcbench's extension: one request a step, frames only when read), and what one request
-        of two 224x224 images costs on the wire (encode, decode, the round trip to a server that does nothing).
+        of two 224x224 images costs on the wire (encode, decode, the round trip to a server that does nothing);
+        and a one-observation-step policy in process against the same checkpoint behind vla-eval 0.8.0's own
+        LeRobot bridge (`python -m vla_eval.model_servers.lerobot`; its protocol: one observation every step).
 serve:  N worker processes, each with its own policy, against N workers that load no policy sharing one server
         (batch 1 and batch N x K), with the peak memory of a simulator worker and of the server; and the server
         alone under S synthetic sessions (requests per second against its batch size), the figure that sizes a
@@ -10,16 +12,20 @@ serve:  N worker processes, each with its own policy, against N workers that loa
 
     with serving("multi_task_dit", checkpoint, max_batch=4) as server: ...   # `tlcbench serve` in a subprocess
 
-Every server here is a `tlcbench serve` process on loopback, as a user starts it; the simulators are the
-harness's own workers. Rates are steady-state ones (`perf.steady_rate`: after every worker's first episode).
+Every server here is a process on loopback, as a user starts it (`tlcbench serve`, or vla-eval's bridge); the
+simulators are the harness's own workers.
+Rates are steady-state ones (`perf.steady_rate`: after every worker's first episode).
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
+import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -33,9 +39,26 @@ from tlcbench.bench.tools.perf import Comparison, PerfSetup, alternate, pool_rat
 from tlcbench.policies.libero_contract import synthetic_observation
 from tlcbench.policies.remote.extension import seed_to_wire
 
-__all__ = ["Served", "remote_vs_in_process", "request_overhead", "serve_scaling", "server_load", "serving"]
+__all__ = [
+    "VLAEVAL_BRIDGE_PROFILE",
+    "Served",
+    "bridge_serves",
+    "remote_vs_in_process",
+    "request_overhead",
+    "serve_scaling",
+    "server_load",
+    "serving",
+    "vlaeval_serving",
+    "vlaeval_vs_in_process",
+]
 
 MAX_WINDOW_S = 300.0  # the longest a server-load measurement runs
+BRIDGE_START_S = 180.0  # vla-eval's bridge imports torch and LeRobot first (13-15 s here when idle)
+# What the in-process policy sees, sent the vla-eval way: robosuite's axis-angle (the bridge never asks for it, see
+# docs/policies.md), the gripper as the policy said it (in process it is not binarised), frames at the size they
+# are rendered (the checkpoint's own: the bridge passes them on unscaled). Rotation, cameras, one action a step:
+# vlaeval_libero's.
+VLAEVAL_BRIDGE_PROFILE = "vlaeval_libero,state_antipodal=false,binarize_gripper=false,image_size=none"
 
 
 @dataclass(frozen=True)
@@ -58,12 +81,47 @@ def serving(name: str, checkpoint: Path | None, max_batch: int = 1, batch_wait_m
             raise RuntimeError(f"tlcbench serve --policy {name} did not come up (exit {process.poll()})")
         yield Served(url, process.pid)
     finally:
-        process.terminate()
+        _stop(process)
+
+
+def _stop(process: subprocess.Popen) -> None:
+    process.terminate()
+    try:
+        process.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def vlaeval_serving(policy_type: str, checkpoint: Path) -> Iterator[Served]:
+    """vla-eval's own LeRobot bridge serving a LeRobot checkpoint on the CPU on a free loopback port, for the
+    duration of the block (up once its `GET /health` answers)."""
+    from tlcbench.policies.remote.vlaeval_link import speaks_vlaeval
+
+    port = _free_port()
+    url = f"ws://127.0.0.1:{port}"
+    command = [sys.executable, "-m", "vla_eval.model_servers.lerobot", f"--args.policy_type={policy_type}",
+               f"--args.checkpoint={checkpoint}", "--args.device=cpu", "--address", f"127.0.0.1:{port}"]  # fmt: skip
+    with tempfile.TemporaryFile("w+") as log:  # not a pipe: a chatty server would block on a full one
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, text=True)
         try:
-            process.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+            deadline = time.monotonic() + BRIDGE_START_S
+            while not speaks_vlaeval(url, timeout_s=1.0):
+                if process.poll() is not None or time.monotonic() > deadline:
+                    log.seek(0)
+                    last = log.read().strip().splitlines()[-1:] or [f"not up after {BRIDGE_START_S:.0f} s"]
+                    raise RuntimeError(f"vla-eval's LeRobot bridge ({policy_type}, {checkpoint}) is not up: {last[0]}")
+                time.sleep(0.5)
+            yield Served(url, process.pid)
+        finally:
+            _stop(process)
 
 
 # -- remote --
@@ -88,27 +146,57 @@ def _worker_rate(setup: PerfSetup, policy: Any) -> float:
     return len(records) / (time.perf_counter() - start) * 3600
 
 
-def remote_vs_in_process(setup: PerfSetup, name: str, checkpoint: Path) -> Comparison:
-    """One worker's episodes per hour: the policy in process, and behind a loopback `tlcbench serve`."""
+def _in_process_vs_served(setup: PerfSetup, name: str, checkpoint: Path, served: Any, client: Any) -> tuple:
+    """Episodes per hour of one worker, repeats alternated: the policy in process, then behind the server the
+    context manager `served` runs for the block, reached by `client(url)`."""
     from tlcbench.bench.executors import build_policy
-    from tlcbench.policies.remote import OpenPIPolicy
 
     local = build_policy(name, str(checkpoint))
     try:
-        with serving(name, checkpoint) as server:
-            remote = OpenPIPolicy(url=server.url)
+        with served as server:
+            remote = client(server.url)
             try:
-                inside, served = alternate(
-                    setup.repeats, lambda: _worker_rate(setup, local), lambda: _worker_rate(setup, remote)
-                )
+                return alternate(setup.repeats, lambda: _worker_rate(setup, local), lambda: _worker_rate(setup, remote))
             finally:
                 remote.close()
     finally:
         local.close()
+
+
+def remote_vs_in_process(setup: PerfSetup, name: str, checkpoint: Path) -> Comparison:
+    """One worker's episodes per hour: the policy in process, and behind a loopback `tlcbench serve`."""
+    from tlcbench.policies.remote import OpenPIPolicy
+
+    inside, served = _in_process_vs_served(setup, name, checkpoint, serving(name, checkpoint), OpenPIPolicy)
     return Comparison(
         "policy behind a loopback server vs in process", "in process", "tlcbench serve", tuple(inside),
         tuple(served), unit="episodes/hour", higher_is_better=True,
         notes={"episodes": setup.episodes, "wire": "openpi + tlcbench.episode/1"},
+    )  # fmt: skip
+
+
+def bridge_serves(checkpoint: Path) -> bool:
+    """Whether vla-eval's LeRobot bridge takes this checkpoint: it refuses policies that read more than one
+    observation step (its chunk buffer skips the observations they need)."""
+    config = json.loads((checkpoint / "config.json").read_text())
+    return int(config.get("n_obs_steps") or 1) == 1
+
+
+def vlaeval_vs_in_process(setup: PerfSetup, name: str, checkpoint: Path) -> Comparison:
+    """One worker's episodes per hour: the policy in process, and behind vla-eval's LeRobot bridge (every step
+    rendered and sent: vla-eval's protocol keeps the chunk on the server and wants each step's observation)."""
+    from tlcbench.policies.remote import VlaEvalPolicy
+
+    policy_type = json.loads((checkpoint / "config.json").read_text())["type"]
+    inside, served = _in_process_vs_served(
+        setup, name, checkpoint, vlaeval_serving(policy_type, checkpoint),
+        lambda url: VlaEvalPolicy(url=url, profile=VLAEVAL_BRIDGE_PROFILE),
+    )  # fmt: skip
+    return Comparison(
+        "policy behind vla-eval's LeRobot bridge vs in process", "in process", "vla-eval bridge", tuple(inside),
+        tuple(served), unit="episodes/hour", higher_is_better=True,
+        notes={"episodes": setup.episodes, "wire": "vla_eval (one observation a step)",
+               "profile": VLAEVAL_BRIDGE_PROFILE},
     )  # fmt: skip
 
 

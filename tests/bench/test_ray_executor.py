@@ -1,7 +1,8 @@
 """The Ray executor on a real local Ray (2 CPUs, loopback only): the records of the local executors; a dead actor's
 episodes (a segfault, a SIGKILL mid-chunk) become error records, are retried on the actor that replaces it, and give
 the records of an undisturbed run; a driver SIGKILLed mid-run is resumed; actors that cannot start or cannot be
-placed neither hang the run nor get episodes. A node lost from a cluster: test_ray_faults.py."""
+placed neither hang the run nor get episodes; actors evaluate a policy behind one server. A node lost from a
+cluster: test_ray_faults.py."""
 
 from __future__ import annotations
 
@@ -30,11 +31,14 @@ from ray_helpers import (
 )
 
 from tlcbench.bench import ray_executor
+from tlcbench.bench.episodes import RunSpec
 from tlcbench.bench.executors import InProcessExecutor, Worker, WorkerSetup
 from tlcbench.bench.faults import RetryingExecutor
 from tlcbench.bench.ray_executor import RayExecutor
 from tlcbench.bench.registry import SUITES
+from tlcbench.bench.tools.perf_serve import serving
 from tlcbench.policies.baselines import RandomPolicy
+from tlcbench.policies.remote import OpenPIPolicy
 from tlcbench.policies.tiny import TinyEncoders, save_untrained
 
 pytestmark = pytest.mark.slow
@@ -82,6 +86,25 @@ def test_ray_actors_give_the_records_of_an_in_process_worker(ray_cluster: dict[s
     assert {r["status"] for r in local + remote} == {"ok"}
     assert by_key(remote) == by_key(local)
     assert ray_cluster["ray"].is_initialized()  # a Ray it did not start is left running
+
+
+def test_ray_actors_evaluate_a_policy_behind_one_server_as_one_process_does(ray_cluster: dict[str, Any]) -> None:
+    """`--policy openpi --url` on Ray: each actor builds its client from the setup's options, loads no policy and
+    opens its own session on the one `tlcbench serve`; the records are those of one in-process client."""
+    with serving("random", None) as server:
+        options = (("url", server.url),)
+        client = OpenPIPolicy(url=server.url)
+        spec = RunSpec(policy="openpi", checkpoint=None, suite=SUITE, tasks={SUITE: (0,)}, episodes=3, max_steps=5)
+        specs = spec.expand(SUITES.get(SUITE), client.identity)  # its identity holds the server's metadata digest
+        worker = Worker(client, SUITES.get(SUITE))
+        local = list(InProcessExecutor(worker).run(specs))
+        worker.close()
+        remote = list(
+            RayExecutor(WorkerSetup(suite=SUITE, policy="openpi", policy_options=options), workers=2).run(specs)
+        )
+    assert {r["status"] for r in local + remote} == {"ok"}
+    assert {r["server"]["url"] for r in remote} == {server.url} and all(r["server"]["requests"] == 6 for r in remote)
+    assert by_key(remote, "server") == by_key(local, "server")
 
 
 def test_a_dead_actor_is_an_error_record_then_retried_on_a_fresh_actor(ray_cluster: dict[str, Any]) -> None:

@@ -7,7 +7,9 @@ vla-eval's LIBERO benchmark flips them and the cameras and state its HELLO asked
 K sessions, each episode getting what it would alone; records say which server and model were evaluated and how
 long each episode waited; a resume is refused when another model is behind the URL;
 an `error` message, a timeout and a reply that can't be executed each end as what they are; a server of the other
-wire is named as such; a server that is not up is one line with nothing written.
+wire is named as such; a server that is not up is one line with nothing written. And vla-eval's own LeRobot bridge
+(its `model_servers/lerobot.py`, started as a user starts it) serving a tiny LeRobot checkpoint made here plays
+the episodes the same checkpoint plays in process.
 """
 
 from __future__ import annotations
@@ -28,11 +30,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 from cli_helpers import ENV, error_line, run_tlcbench, stored_records
+from served_helpers import noted_episodes, outcome
 
+from tlcbench.bench.registry import POLICIES
+from tlcbench.bench.tools.perf_serve import VLAEVAL_BRIDGE_PROFILE, vlaeval_serving
 from tlcbench.policies.base import PolicyUnavailableError, TaskInfo
 from tlcbench.policies.libero_contract import synthetic_observation
 from tlcbench.policies.remote import ReplyError, ServedModelChangedError, ServerError, VlaEvalPolicy, WrongWireError
 from tlcbench.policies.remote.connection import WebsocketLink
+from tlcbench.policies.tiny import TinyEncoders, save_untrained
 
 ROOT = Path(__file__).parents[2]
 HERE = Path(__file__).parent
@@ -334,3 +340,34 @@ def test_a_server_that_is_not_up_is_one_line_and_writes_nothing(tmp_path: Path) 
     assert done.returncode == 2
     assert error_line(done).startswith(f"error: no policy server answers at {not_up} ")
     assert list(tmp_path.iterdir()) == []
+
+
+# -- vla-eval's own LeRobot bridge --
+
+
+@pytest.mark.slow
+def test_a_lerobot_checkpoint_behind_vlaevals_own_bridge_plays_the_in_process_episodes(
+    tiny_encoders: TinyEncoders, tmp_path: Path
+) -> None:
+    # ACT reads one observation step (the bridge refuses others); chunks of 10, 5 executed: 10 steps, two plans.
+    checkpoint = save_untrained("act", tmp_path / "act", tiny_encoders)
+    local = POLICIES.get("act")(checkpoint=str(checkpoint))
+    size = tiny_encoders.image_size  # rendered at the checkpoint's size: the bridge would rescale other frames
+    expected, expected_actions = noted_episodes(local, image_size=size)
+    local.close()
+    with vlaeval_serving("act", checkpoint) as server:  # up in ~15 s: it imports torch and LeRobot
+        remote = VlaEvalPolicy(url=server.url, profile=VLAEVAL_BRIDGE_PROFILE)
+        try:
+            records, actions = noted_episodes(remote, image_size=size)
+        finally:
+            remote.close()
+    assert [outcome(r) for r in records] == [outcome(r) for r in expected]
+    assert all(r["status"] == "ok" and r["steps"] == 10 and r["server"]["requests"] == 10 for r in records), records
+    assert {r["server"]["metadata"]["model_server"] for r in records} == {"LeRobotModelServer"}
+    assert len(expected_actions) == 2
+    for seed, taken in expected_actions.items():
+        # The first plan reads the same first observation on both sides: equal but for another process's float32
+        # arithmetic (measured: within 2.4e-7). The second plan reads a state those last bits moved (up to 3.4e-5).
+        served, own = np.stack(actions[seed]), np.stack(taken)
+        np.testing.assert_allclose(served[:5], own[:5], atol=1e-6, err_msg=str(seed))
+        np.testing.assert_allclose(served, own, atol=1e-4, err_msg=str(seed))

@@ -23,10 +23,9 @@ from typing import Any
 import numpy as np
 import pytest
 from cli_helpers import ENV, TLCBENCH, stored_records
+from served_helpers import noted_episodes, outcome
 
-from tlcbench.bench.episodes import RunSpec
-from tlcbench.bench.executors import InProcessExecutor, Worker
-from tlcbench.bench.registry import POLICIES, SUITES
+from tlcbench.bench.registry import POLICIES
 from tlcbench.bench.serving.model import ServedModel
 from tlcbench.bench.serving.server import PolicyServer
 from tlcbench.policies.base import TaskInfo
@@ -37,7 +36,6 @@ from tlcbench.policies.remote.connection import WebsocketLink
 from tlcbench.policies.remote.extension import seed_to_wire
 from tlcbench.policies.remote.profiles import axis_angle
 from tlcbench.policies.tiny import INSTRUCTIONS, TinyEncoders, save_untrained
-from tlcbench.reports.record_format import TIMING_FIELDS
 
 ROOT = Path(__file__).parents[2]
 OPENPI_PYTHON = ROOT / ".venv-openpi" / "bin" / "python"
@@ -148,69 +146,17 @@ def test_openpis_own_client_gets_the_in_process_actions(served: str, checkpoint:
 # -- LIBERO episodes served --
 
 
-class _Spy:
-    """A policy whose actions are noted per episode (by the episode's policy seed)."""
-
-    def __init__(self, policy: Any) -> None:
-        self.policy, self.actions = policy, {}
-        self._seeds: dict[int, tuple] = {}  # episode state -> its seed
-        self._seed: tuple = ()
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.policy, name)
-
-    def reset(self, seed: np.random.SeedSequence, task: TaskInfo) -> None:
-        self._seed = (seed.entropy, seed.spawn_key)
-        self.policy.reset(seed, task)
-
-    def act(self, observation: dict, instruction: str) -> np.ndarray:
-        action = self.policy.act(observation, instruction)
-        self.actions.setdefault(self._seed, []).append(action)
-        return action
-
-    def begin_episode(self, seed: np.random.SeedSequence, task: TaskInfo) -> Any:
-        state = self.policy.begin_episode(seed, task)
-        self._seeds[id(state)] = (seed.entropy, seed.spawn_key)
-        return state
-
-    def act_batch(self, states: list, observations: list, instructions: list) -> list[np.ndarray]:
-        actions = self.policy.act_batch(states, observations, instructions)
-        for state, action in zip(states, actions, strict=True):
-            self.actions.setdefault(self._seeds[id(state)], []).append(action)
-        return actions
-
-
-def _episodes(
-    policy: Any, k: int = 1, episodes: int = 2, steps: int = 10
-) -> tuple[list[dict], dict[tuple, list[np.ndarray]]]:
-    """Episodes of one LIBERO task (one env per slot); 10 steps are two plans of the tiny policy."""
-    spy = _Spy(policy)
-    suite = SUITES.get("libero_object")
-    spec = RunSpec(policy=policy.identity.name, checkpoint=None, suite="libero_object",
-                   tasks={"libero_object": (0,)}, episodes=episodes, max_steps=steps, image_size=224)  # fmt: skip
-    worker = Worker(spy, suite, envs_per_worker=k)  # type: ignore[arg-type]
-    try:
-        records = list(InProcessExecutor(worker).run(spec.expand(suite, policy.identity)))
-    finally:
-        worker.drop_env()
-    return sorted(records, key=lambda r: r["init_state"]), spy.actions
-
-
-def _outcome(record: dict) -> dict:
-    return {k: v for k, v in record.items() if k not in (*TIMING_FIELDS, "key", "policy", "run_id", "server")}
-
-
 @pytest.mark.slow
 def test_libero_episodes_served_are_the_in_process_ones_and_batching_keeps_outcomes(
     served: str, checkpoint: Path
 ) -> None:
     local = POLICIES.get("multi_task_dit")(checkpoint=str(checkpoint))
-    expected, expected_actions = _episodes(local)
+    expected, expected_actions = noted_episodes(local)
     local.close()
     remote = OpenPIPolicy(url=served)
     try:
-        records, actions = _episodes(remote)
-        assert [_outcome(r) for r in records] == [_outcome(r) for r in expected]
+        records, actions = noted_episodes(remote)
+        assert [outcome(r) for r in records] == [outcome(r) for r in expected]
         assert all(r["status"] == "ok" and r["steps"] == 10 for r in records), records
         assert len(expected_actions) == 2
         for seed, taken in expected_actions.items():
@@ -218,8 +164,8 @@ def test_libero_episodes_served_are_the_in_process_ones_and_batching_keeps_outco
         assert all(r["server"]["profile"] == "tlcbench" and r["server"]["requests"] == 11 for r in records)
         # Two episodes in lockstep on two connections, batched by the server: the same outcomes, actions equal
         # to float32 rounding (a batch's rows may differ from an episode's alone in the last bits).
-        batched, batched_actions = _episodes(remote, k=2)
-        assert [_outcome(r) for r in batched] == [_outcome(r) for r in expected]
+        batched, batched_actions = noted_episodes(remote, k=2)
+        assert [outcome(r) for r in batched] == [outcome(r) for r in expected]
         for seed, taken in expected_actions.items():
             np.testing.assert_allclose(np.stack(batched_actions[seed]), np.stack(taken), atol=1e-5)
     finally:
@@ -332,7 +278,7 @@ def test_a_server_killed_and_restarted_during_a_two_worker_run_loses_and_duplica
     assert sum(r["retries"] for r in records) >= 1  # what was in flight was run again
     # The uninterrupted run: the same episodes with the policy in process.
     local = POLICIES.get("multi_task_dit")(checkpoint=str(checkpoint))
-    expected, _ = _episodes(local, episodes=3, steps=24)
+    expected, _ = noted_episodes(local, episodes=3, steps=24)
     local.close()
-    served = {r["init_state"]: _outcome(r) | {"retries": 0} for r in records}
-    assert served == {r["init_state"]: _outcome(r) for r in expected}, log.read_text()[-2000:]
+    served = {r["init_state"]: outcome(r) | {"retries": 0} for r in records}
+    assert served == {r["init_state"]: outcome(r) for r in expected}, log.read_text()[-2000:]

@@ -1,0 +1,66 @@
+"""LIBERO episodes of one policy with every action it gave noted: the in-process and the served policy compared
+action for action (test_serve.py, test_remote_vlaeval.py)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from tlcbench.bench.episodes import RunSpec
+from tlcbench.bench.executors import InProcessExecutor, Worker
+from tlcbench.bench.registry import SUITES
+from tlcbench.policies.base import TaskInfo
+from tlcbench.reports.record_format import TIMING_FIELDS
+
+
+class ActionSpy:
+    """A policy whose actions are noted per episode (by the episode's policy seed)."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy, self.actions = policy, {}
+        self._seeds: dict[int, tuple] = {}  # episode state -> its seed
+        self._seed: tuple = ()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.policy, name)
+
+    def reset(self, seed: np.random.SeedSequence, task: TaskInfo) -> None:
+        self._seed = (seed.entropy, seed.spawn_key)
+        self.policy.reset(seed, task)
+
+    def act(self, observation: dict, instruction: str) -> np.ndarray:
+        action = self.policy.act(observation, instruction)
+        self.actions.setdefault(self._seed, []).append(action)
+        return action
+
+    def begin_episode(self, seed: np.random.SeedSequence, task: TaskInfo) -> Any:
+        state = self.policy.begin_episode(seed, task)
+        self._seeds[id(state)] = (seed.entropy, seed.spawn_key)
+        return state
+
+    def act_batch(self, states: list, observations: list, instructions: list) -> list[np.ndarray]:
+        actions = self.policy.act_batch(states, observations, instructions)
+        for state, action in zip(states, actions, strict=True):
+            self.actions.setdefault(self._seeds[id(state)], []).append(action)
+        return actions
+
+
+def noted_episodes(
+    policy: Any, k: int = 1, episodes: int = 2, steps: int = 10, image_size: int = 224
+) -> tuple[list[dict], dict[tuple, list[np.ndarray]]]:
+    """Episodes of one LIBERO task (one env per slot); 10 steps are two plans of the tiny policy."""
+    spy = ActionSpy(policy)
+    suite = SUITES.get("libero_object")
+    spec = RunSpec(policy=policy.identity.name, checkpoint=None, suite="libero_object", tasks={"libero_object": (0,)},
+                   episodes=episodes, max_steps=steps, image_size=image_size)  # fmt: skip
+    worker = Worker(spy, suite, envs_per_worker=k)  # type: ignore[arg-type]
+    try:
+        records = list(InProcessExecutor(worker).run(spec.expand(suite, policy.identity)))
+    finally:
+        worker.drop_env()
+    return sorted(records, key=lambda r: r["init_state"]), spy.actions
+
+
+def outcome(record: dict) -> dict:
+    return {k: v for k, v in record.items() if k not in (*TIMING_FIELDS, "key", "policy", "run_id", "server")}
