@@ -1,4 +1,4 @@
-"""Object layout: the objects LIBERO placed on a surface shifted by 0.5..5 cm, never into another object.
+"""Object layout: the objects LIBERO placed on a surface shifted by 0.5..10 cm, never into another object.
 
 LIBERO-plus shifts whole placement regions (about 0.5-1 cm at level 1, 2-5 cm at level 5). LIBERO's own regions
 are 2-5 cm boxes, smaller than the harshest shifts, so here each object's region moves with it by the drawn shift,
@@ -54,12 +54,15 @@ class ObjectShift(SceneEdit):
 
     group: ClassVar[str] = "layout"
     name: ClassVar[str] = "object_shift"
-    description: ClassVar[str] = "objects shifted 0.5..5 cm on their support, never into another object"
+    description: ClassVar[str] = "objects shifted 0.5..10 cm on their support, never into another object"
+    # Version 2: level 5 was 4.1..5 cm, milder than LIBERO-plus's median layout variant of libero_object task 0
+    # (its largest object displacement 8.3 cm, measured by `change`); now 8.1..10 cm (docs/reproduce.md).
+    version: ClassVar[int] = 2
 
     @classmethod
     def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
         check_level(level)
-        low, high = level_range(level, 0.005, 0.05)
+        low, high = level_range(level, 0.005, 0.10)
         return {"shift_m": [round(low, 6), round(high, 6)], "seed": int(rng.integers(2**31))}
 
     def apply(self, scene: Scene) -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""Robot initial state: the arm's joints offset along a random unit direction of joint space (0.1..0.5 rad).
+"""Robot initial state: the arm's joints offset along a random unit direction of joint space (0.03..0.5 rad).
 
 LIBERO-plus sets its perturbed joints before the init state, which then restores the default pose, so most of its
 perturbation is undone. Here the offset is applied after the init state, the controller is re-synced to hold the new
@@ -6,7 +6,7 @@ pose, and what the settle steps left of it is measured and recorded (joint drift
 
 >>> params = RobotInit.draw(np.random.default_rng(0), level=2)
 >>> params["magnitude_rad"]
-0.2
+0.1475
 """
 
 from __future__ import annotations
@@ -16,12 +16,13 @@ from typing import Any, ClassVar
 import mujoco
 import numpy as np
 
-from tlcbench.perturbations.base import SceneEdit, check_level
+from tlcbench.perturbations.base import LEVELS, SceneEdit, check_level
 from tlcbench.perturbations.scene import Scene
 
 __all__ = ["RobotInit"]
 
 MAX_ATTEMPTS = 32
+MAGNITUDE_RAD = (0.03, 0.5)  # level 1 and level 5, linear between
 
 
 def _robot_in_contact(scene: Scene, robot_bodies: set[int]) -> bool:
@@ -39,13 +40,17 @@ class RobotInit(SceneEdit):
 
     group: ClassVar[str] = "robot"
     name: ClassVar[str] = "robot_init"
-    description: ClassVar[str] = "initial joints offset by 0.1..0.5 rad along a random direction, held after settling"
+    description: ClassVar[str] = "initial joints offset by 0.03..0.5 rad along a random direction, held after settling"
+    # Version 2: level 1 was 0.1 rad (largest joint offset ~0.08), harsher than LIBERO-plus's median robot variant
+    # of libero_object task 0 (largest joint offset 0.033 rad, measured by `change`); now 0.03 (docs/reproduce.md).
+    version: ClassVar[int] = 2
 
     @classmethod
     def draw(cls, rng: np.random.Generator, level: int) -> dict[str, Any]:
         check_level(level)
+        magnitude = MAGNITUDE_RAD[0] + (MAGNITUDE_RAD[1] - MAGNITUDE_RAD[0]) * (level - 1) / (len(LEVELS) - 1)
         # Directions are drawn at apply time from this seed, so a colliding one can be replaced reproducibly.
-        return {"magnitude_rad": round(0.1 * level, 10), "seed": int(rng.integers(2**31))}
+        return {"magnitude_rad": round(magnitude, 10), "seed": int(rng.integers(2**31))}
 
     def apply(self, scene: Scene) -> dict[str, Any]:
         m, d = scene.model, scene.data

@@ -29,10 +29,12 @@ def test_offset_holds_after_settling(spatial_env) -> None:
     _, info = env.reset(seed=0, options={"init_state": 0})
     measured = info["perturbation_measured"]
     q = spatial_env.data.qpos[spatial_env.robot_joint_qpos_indexes()]
+    magnitude = params["magnitude_rad"]
+    assert magnitude == 0.265  # level 3: halfway between level 1's 0.03 and level 5's 0.5 rad
     assert measured["applied"]
-    assert abs(np.linalg.norm(np.array(measured["joint_target"]) - default) - 0.3) < 0.01
+    assert abs(np.linalg.norm(np.array(measured["joint_target"]) - default) - magnitude) < 0.01
     assert measured["joint_drift_rad"] < 0.02  # LIBERO-plus's version drifts back 0.1-0.4 rad
-    assert abs(np.linalg.norm(q - default) - 0.3) < 0.03
+    assert abs(np.linalg.norm(q - default) - magnitude) < 0.03
     assert measured["eef_offset_after_settle_m"] > 0.02
     assert not _robot_touches_something(spatial_env)
     mujoco.mj_forward(spatial_env.model, spatial_env.data)
