@@ -35,10 +35,9 @@ from tlcbench.bench.episodes import RunSpec
 from tlcbench.bench.executors import InProcessExecutor, Worker, WorkerSetup
 from tlcbench.bench.faults import RetryingExecutor
 from tlcbench.bench.ray_executor import RayExecutor
-from tlcbench.bench.registry import SUITES
-from tlcbench.bench.tools.perf_serve import serving
+from tlcbench.bench.registry import POLICIES, SUITES
+from tlcbench.bench.tools.perf_serve import VLAEVAL_BRIDGE_PROFILE, serving, vlaeval_serving
 from tlcbench.policies.baselines import RandomPolicy
-from tlcbench.policies.remote import OpenPIPolicy
 from tlcbench.policies.tiny import TinyEncoders, save_untrained
 
 pytestmark = pytest.mark.slow
@@ -88,22 +87,30 @@ def test_ray_actors_give_the_records_of_an_in_process_worker(ray_cluster: dict[s
     assert ray_cluster["ray"].is_initialized()  # a Ray it did not start is left running
 
 
-def test_ray_actors_evaluate_a_policy_behind_one_server_as_one_process_does(ray_cluster: dict[str, Any]) -> None:
-    """`--policy openpi --url` on Ray: each actor builds its client from the setup's options, loads no policy and
-    opens its own session on the one `tlcbench serve`; the records are those of one in-process client."""
-    with serving("random", None) as server:
-        options = (("url", server.url),)
-        client = OpenPIPolicy(url=server.url)
-        spec = RunSpec(policy="openpi", checkpoint=None, suite=SUITE, tasks={SUITE: (0,)}, episodes=3, max_steps=5)
+@pytest.mark.parametrize("wire", ["openpi", "vla_eval"])
+def test_ray_actors_evaluate_a_policy_behind_one_server_as_one_process_does(
+    ray_cluster: dict[str, Any], wire: str, tiny_encoders: TinyEncoders, tmp_path: Path
+) -> None:
+    """`--policy openpi|vla_eval --url` on Ray: each actor builds its client from the setup's options, loads no
+    policy and opens its own session on the one server (`tlcbench serve`; vla-eval's own LeRobot bridge serving a
+    tiny ACT); the records are those of one in-process client."""
+    if wire == "openpi":
+        served, options, requests = serving("random", None), (), 6  # episode_start, then one request a step
+    else:
+        act = save_untrained("act", tmp_path / "act", tiny_encoders)
+        served, options, requests = vlaeval_serving("act", act), (("profile", VLAEVAL_BRIDGE_PROFILE),), 5
+    with served as server:
+        options = (("url", server.url), *options)
+        client = POLICIES.get(wire)(**dict(options))
+        spec = RunSpec(policy=wire, checkpoint=None, suite=SUITE, tasks={SUITE: (0,)}, episodes=3, max_steps=5)
         specs = spec.expand(SUITES.get(SUITE), client.identity)  # its identity holds the server's metadata digest
         worker = Worker(client, SUITES.get(SUITE))
         local = list(InProcessExecutor(worker).run(specs))
         worker.close()
-        remote = list(
-            RayExecutor(WorkerSetup(suite=SUITE, policy="openpi", policy_options=options), workers=2).run(specs)
-        )
+        remote = list(RayExecutor(WorkerSetup(suite=SUITE, policy=wire, policy_options=options), workers=2).run(specs))
     assert {r["status"] for r in local + remote} == {"ok"}
-    assert {r["server"]["url"] for r in remote} == {server.url} and all(r["server"]["requests"] == 6 for r in remote)
+    assert {r["server"]["url"] for r in remote} == {server.url}
+    assert all(r["server"]["requests"] == requests for r in remote)
     assert by_key(remote, "server") == by_key(local, "server")
 
 
