@@ -1,7 +1,8 @@
 """Object layout: the objects LIBERO placed on a surface shifted by 0.5..10 cm, never into another object.
 
-LIBERO-plus shifts whole placement regions (about 0.5-1 cm at level 1, 2-5 cm at level 5). LIBERO's own regions
-are 2-5 cm boxes, smaller than the harshest shifts, so here each object's region moves with it by the drawn shift,
+LIBERO-plus shifts whole placement regions (its layout variants of libero_object task 0 move the largest object
+3.0 cm at severity 1, 8.3 cm at 3, 14.2 cm at 5, measured). LIBERO's own regions are 2-5 cm boxes, smaller than
+the harshest shifts, so here each object's region moves with it by the drawn shift,
 and the shifted object must still rest on what supported it (the table, the floor, a box) and touch nothing else.
 Objects that carry another object, and stacked ones, are left where they are. Shift directions are drawn at apply
 time from the seed in the parameters, so a colliding draw is replaced reproducibly.

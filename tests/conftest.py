@@ -25,9 +25,9 @@ LONGEST_FIRST = (
     "test_lockstep.py",  # 276
     "test_conformance.py",  # ~250 (368 before its noise perturbations went to one suite)
     "test_soft_reset.py",  # 173
+    "test_perf.py",  # ~210: + both wires against in process (67)
     "test_ray_executor.py",  # ~190: + an actor killed mid-chunk, the driver killed and resumed (replaced a 13 s one)
     "test_serve.py",  # ~140: a server killed during a 2-worker run (75), served LIBERO episodes (28)
-    "test_perf.py",  # 144
     "test_faults.py",  # ~110: + memory exhausted twice, two runs on one folder; the hung worker's timeout 40 -> 15 s
     "test_durability.py",  # ~110: + preempted (SIGTERM then SIGKILL), a full disk (tmpfs), a damaged log salvaged
     "test_remote_vlaeval.py",  # ~85: vla-eval's own LeRobot bridge (~50), a LIBERO run of 2 episodes (22-24)

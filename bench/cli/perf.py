@@ -364,8 +364,11 @@ def _summary(console: Any, results: dict[str, list[Any]]) -> None:
                      f"{comparison.notes['peak_rss_mb_per_worker_of_2']:.0f} MB with 2")  # fmt: skip
     for comparison in results.get("remote", []):
         verdict = "met" if comparison.ratio >= TARGETS["remote"] else "MISSED"
+        # vla-eval's protocol wants every step's frames: its row says what that costs, the target is the wire's.
+        target = "no target: every step rendered" if comparison.notes["wire"].startswith("vla_eval") else (
+            f"target >= x0.9: {verdict}")  # fmt: skip
         lines.append(f"{comparison.name}, {comparison.notes['policy']}: x{comparison.ratio:.2f} episodes/hour "
-                     f"(target >= x0.9: {verdict})")  # fmt: skip
+                     f"({target})")  # fmt: skip
     for comparison in results.get("serve", []):
         verdict = "met" if comparison.ratio >= TARGETS["serve"] else "MISSED"
         lines.append(f"{comparison.name}: x{comparison.ratio:.2f} (target >= x1: {verdict}); simulator worker peak "

@@ -100,28 +100,36 @@ def _free_port() -> int:
 
 
 @contextlib.contextmanager
-def vlaeval_serving(policy_type: str, checkpoint: Path) -> Iterator[Served]:
+def vlaeval_serving(policy_type: str, checkpoint: Path, tries: int = 3) -> Iterator[Served]:
     """vla-eval's own LeRobot bridge serving a LeRobot checkpoint on the CPU on a free loopback port, for the
-    duration of the block (up once its `GET /health` answers)."""
+    duration of the block (up once its `GET /health` answers and the process is ours and alive). The bridge takes
+    no port 0, so a port is picked first: one taken in between ends that start, and another port is tried."""
     from tlcbench.policies.remote.vlaeval_link import speaks_vlaeval
 
-    port = _free_port()
-    url = f"ws://127.0.0.1:{port}"
-    command = [sys.executable, "-m", "vla_eval.model_servers.lerobot", f"--args.policy_type={policy_type}",
-               f"--args.checkpoint={checkpoint}", "--args.device=cpu", "--address", f"127.0.0.1:{port}"]  # fmt: skip
-    with tempfile.TemporaryFile("w+") as log:  # not a pipe: a chatty server would block on a full one
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, text=True)
-        try:
-            deadline = time.monotonic() + BRIDGE_START_S
-            while not speaks_vlaeval(url, timeout_s=1.0):
-                if process.poll() is not None or time.monotonic() > deadline:
-                    log.seek(0)
-                    last = log.read().strip().splitlines()[-1:] or [f"not up after {BRIDGE_START_S:.0f} s"]
-                    raise RuntimeError(f"vla-eval's LeRobot bridge ({policy_type}, {checkpoint}) is not up: {last[0]}")
-                time.sleep(0.5)
-            yield Served(url, process.pid)
-        finally:
-            _stop(process)
+    for attempt in range(1, tries + 1):
+        port = _free_port()
+        url = f"ws://127.0.0.1:{port}"
+        command = [sys.executable, "-m", "vla_eval.model_servers.lerobot", f"--args.policy_type={policy_type}",
+                   f"--args.checkpoint={checkpoint}", "--args.device=cpu", f"--address=127.0.0.1:{port}"]  # fmt: skip
+        with tempfile.TemporaryFile("w+") as log:  # not a pipe: a chatty server would block on a full one
+            process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, text=True)
+            try:
+                deadline = time.monotonic() + BRIDGE_START_S
+                while process.poll() is None and not speaks_vlaeval(url, timeout_s=1.0):
+                    if time.monotonic() > deadline:
+                        raise RuntimeError(f"vla-eval's LeRobot bridge ({policy_type}, {checkpoint}) is not up after "
+                                           f"{BRIDGE_START_S:.0f} s")  # fmt: skip
+                    time.sleep(0.5)
+                if process.poll() is None:
+                    yield Served(url, process.pid)
+                    return
+                log.seek(0)
+                said = log.read().strip().splitlines()[-1:] or ["nothing"]
+                if attempt == tries or "address already in use" not in said[0].lower():
+                    raise RuntimeError(f"vla-eval's LeRobot bridge ({policy_type}, {checkpoint}) exited with "
+                                       f"{process.returncode}: {said[0]}")  # fmt: skip
+            finally:
+                _stop(process)
 
 
 # -- remote --
@@ -167,7 +175,8 @@ def remote_vs_in_process(setup: PerfSetup, name: str, checkpoint: Path) -> Compa
     """One worker's episodes per hour: the policy in process, and behind a loopback `tlcbench serve`."""
     from tlcbench.policies.remote import OpenPIPolicy
 
-    inside, served = _in_process_vs_served(setup, name, checkpoint, serving(name, checkpoint), OpenPIPolicy)
+    client = lambda url: OpenPIPolicy(url=url)  # noqa: E731
+    inside, served = _in_process_vs_served(setup, name, checkpoint, serving(name, checkpoint), client)
     return Comparison(
         "policy behind a loopback server vs in process", "in process", "tlcbench serve", tuple(inside),
         tuple(served), unit="episodes/hour", higher_is_better=True,
@@ -176,10 +185,14 @@ def remote_vs_in_process(setup: PerfSetup, name: str, checkpoint: Path) -> Compa
 
 
 def bridge_serves(checkpoint: Path) -> bool:
-    """Whether vla-eval's LeRobot bridge takes this checkpoint: it refuses policies that read more than one
-    observation step (its chunk buffer skips the observations they need)."""
-    config = json.loads((checkpoint / "config.json").read_text())
-    return int(config.get("n_obs_steps") or 1) == 1
+    """Whether vla-eval's LeRobot bridge serves this checkpoint on its default path: it refuses policies that read
+    more than one observation step (its chunk buffer skips the observations they need), and that path fails on
+    Multitask DiT even with one (docs/policies.md)."""
+    config_file = checkpoint / "config.json"
+    if not config_file.is_file():
+        return False
+    config = json.loads(config_file.read_text())
+    return int(config.get("n_obs_steps") or 1) == 1 and config.get("type") != "multi_task_dit"
 
 
 def vlaeval_vs_in_process(setup: PerfSetup, name: str, checkpoint: Path) -> Comparison:

@@ -42,6 +42,23 @@ def test_perf_compares_the_harness_and_lazy_rendering_on_real_episodes(tmp_path:
 
 
 @pytest.mark.slow
+def test_perf_times_a_policy_behind_each_wire_against_in_process(tmp_path: Path) -> None:
+    done = _run("--only", "remote", "--max-steps", "8", "--repeats", "1", "--size", "64", "--episodes", "1",
+                cwd=tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    out = done.stdout
+    # openpi's wire behind `tlcbench serve`, and vla-eval's own LeRobot bridge serving a tiny ACT (the bridge
+    # refuses the paper's 2-observation Multitask DiT), each side by side with the policy in process.
+    assert "ratio tlcbench serve / in process:" in out and "ratio vla-eval bridge / in process:" in out
+    assert "one openpi request of two 64x64 images" in out
+    summary = out.split("summary")[1]
+    assert "policy behind a loopback server vs in process, Multitask DiT, tiny" in summary
+    assert "policy behind vla-eval's LeRobot bridge vs in process, ACT, tiny" in summary
+    assert "(no target: every step rendered)" in summary
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.slow
 def test_perf_measures_batched_inference_for_every_k_and_counts_differing_outcomes(tmp_path: Path) -> None:
     done = _run("--only", "batch", "--max-steps", "8", "--repeats", "1", "--size", "64", "--envs", "4,2",
                 cwd=tmp_path)  # fmt: skip

@@ -105,8 +105,10 @@ def test_ray_actors_evaluate_a_policy_behind_one_server_as_one_process_does(
         spec = RunSpec(policy=wire, checkpoint=None, suite=SUITE, tasks={SUITE: (0,)}, episodes=3, max_steps=5)
         specs = spec.expand(SUITES.get(SUITE), client.identity)  # its identity holds the server's metadata digest
         worker = Worker(client, SUITES.get(SUITE))
-        local = list(InProcessExecutor(worker).run(specs))
-        worker.close()
+        try:
+            local = list(InProcessExecutor(worker).run(specs))
+        finally:
+            worker.close()
         remote = list(RayExecutor(WorkerSetup(suite=SUITE, policy=wire, policy_options=options), workers=2).run(specs))
     assert {r["status"] for r in local + remote} == {"ok"}
     assert {r["server"]["url"] for r in remote} == {server.url}
