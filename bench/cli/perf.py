@@ -292,8 +292,8 @@ def _served_sections(
                       f"bytes): encode {cost['encode_ms']:.2f} ms, decode {cost['decode_ms']:.2f} ms, round trip to a "
                       f"served zero policy {cost['round_trip_ms']:.2f} ms (medians)")  # fmt: skip
         with tempfile.TemporaryDirectory(prefix="tlcbench-perf-bridge-") as scratch:
-            bridge_label, bridge_name, bridge_folder = _bridge_policy(label, name, folder, setup.image_size,
-                                                                      Path(scratch))  # fmt: skip
+            bridge_label, bridge_name, bridge_folder = perf_serve.bridge_policy(label, name, folder, setup.image_size,
+                                                                                Path(scratch))  # fmt: skip
             comparison = perf_serve.vlaeval_vs_in_process(setup, bridge_name, bridge_folder)
         comparison.notes["policy"] = bridge_label
         results["remote"].append(comparison)
@@ -311,18 +311,6 @@ def _served_sections(
         for batch, rate in rates.items():
             table.add_row(str(batch), f"{rate:.1f}", f"x{rate / rates[1]:.2f}")
         console.print(table)
-
-
-def _bridge_policy(label: str, name: str, folder: Path, size: int, scratch: Path) -> tuple[str, str, Path]:
-    """The policy vla-eval's LeRobot bridge serves in the remote section: the section's own when it reads one
-    observation step (the bridge refuses others), else a tiny ACT saved in `scratch`."""
-    from tlcbench.bench.tools import perf_serve
-    from tlcbench.policies.tiny import build_tiny_encoders, save_untrained
-
-    if perf_serve.bridge_serves(folder):
-        return label, name, folder
-    act = save_untrained("act", scratch / "act", build_tiny_encoders(scratch / "encoders", image_size=size))
-    return "ACT, tiny, n_obs 1 / n_action 5 (the bridge serves one-observation-step policies only)", "act", act
 
 
 def _plan_comparisons(label: str, name: str, folder: Path, setup: Any, lockstep: tuple[int, ...]) -> list[Any]:

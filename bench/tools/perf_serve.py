@@ -42,6 +42,7 @@ from tlcbench.policies.remote.extension import seed_to_wire
 __all__ = [
     "VLAEVAL_BRIDGE_PROFILE",
     "Served",
+    "bridge_policy",
     "bridge_serves",
     "remote_vs_in_process",
     "request_overhead",
@@ -193,6 +194,17 @@ def bridge_serves(checkpoint: Path) -> bool:
         return False
     config = json.loads(config_file.read_text())
     return int(config.get("n_obs_steps") or 1) == 1 and config.get("type") != "multi_task_dit"
+
+
+def bridge_policy(label: str, name: str, folder: Path, size: int, scratch: Path) -> tuple[str, str, Path]:
+    """The (label, registry name, checkpoint) vla-eval's LeRobot bridge serves in the remote section: the
+    section's own policy when the bridge serves it, else a tiny ACT saved in `scratch`."""
+    from tlcbench.policies.tiny import build_tiny_encoders, save_untrained
+
+    if bridge_serves(folder):
+        return label, name, folder
+    act = save_untrained("act", scratch / "act", build_tiny_encoders(scratch / "encoders", image_size=size))
+    return "ACT, tiny, n_obs 1 / n_action 5 (the bridge serves one-observation-step policies only)", "act", act
 
 
 def vlaeval_vs_in_process(setup: PerfSetup, name: str, checkpoint: Path) -> Comparison:
