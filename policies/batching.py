@@ -28,6 +28,7 @@ rows, 4.4 against 4.0 at 4; at 1 or 2 rows its matrix-vector product is the fast
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
@@ -44,48 +45,88 @@ __all__ = [
 MIN_TRANSPOSED_ROWS = 4  # from 4 rows on the product by the transposed copy is the faster (module docstring)
 
 
+_noise = threading.local()  # this thread's generators, innermost last (each inference thread draws its own rows)
+_noise_lock = threading.Lock()
+_noise_users = 0  # blocks inside `episode_noise`, all threads together: torch's draws are ours while any is
+_torch_draws: tuple[Any, Any, Any] | None = None  # torch's own randn, randn_like, normal while ours stand in
+
+
 @contextlib.contextmanager
 def episode_noise(generators: Sequence[Any]) -> Iterator[None]:
     """Inside: `torch.randn`, `torch.randn_like` and `torch.normal(mean, std, size)` without a generator draw a
     tensor whose leading dimension is the batch (len(generators)) row by row, row i from `generators[i]`.
 
-    Every other call (another leading dimension, an explicit generator) is left as it is. The generators live on
-    the CPU, so rows are the same on any device (each row is moved to the device asked for).
+    Every other call (another leading dimension, an explicit generator, another thread outside such a block) is
+    left as it is. The generators live on the CPU, so rows are the same on any device (each row is moved to the
+    device asked for). Threads may be inside at once, each with its own generators (a server's inference threads).
     """
+    global _noise_users
+    stack = _noise.__dict__.setdefault("generators", [])
+    with _noise_lock:
+        if _noise_users == 0:
+            _install_episode_draws()
+        _noise_users += 1
+    stack.append(list(generators))
+    try:
+        yield
+    finally:
+        stack.pop()
+        with _noise_lock:
+            _noise_users -= 1
+            if _noise_users == 0:
+                _restore_torch_draws()
+
+
+def _install_episode_draws() -> None:
+    """torch's draws replaced by ones that read this thread's innermost `episode_noise` generators, if any."""
     import torch
 
-    batch = len(generators)
-    randn, randn_like, normal = torch.randn, torch.randn_like, torch.normal
+    global _torch_draws
+    randn, randn_like, normal = _torch_draws = torch.randn, torch.randn_like, torch.normal
 
-    def rows(shape: Sequence[int], dtype: Any, device: Any) -> Any:
-        drawn = [randn(tuple(shape[1:]), generator=g, dtype=dtype or torch.get_default_dtype()) for g in generators]
+    def generators(shape: Sequence[int]) -> list[Any] | None:
+        """This thread's innermost generators, if a draw of `shape` is one row per generator."""
+        stack = getattr(_noise, "generators", None)
+        return stack[-1] if stack and len(shape) >= 1 and shape[0] == len(stack[-1]) else None
+
+    def rows(drawn_from: list[Any], shape: Sequence[int], dtype: Any, device: Any) -> Any:
+        dtype = dtype or torch.get_default_dtype()
+        drawn = [randn(tuple(shape[1:]), generator=g, dtype=dtype) for g in drawn_from]
         return torch.stack(drawn).to(device if device is not None else "cpu")
 
     def our_randn(*size: Any, generator: Any = None, dtype: Any = None, device: Any = None, **kwargs: Any) -> Any:
         if "size" in kwargs:  # torch.randn(size=(...)), as Multitask DiT's sampler calls it
             size = (kwargs.pop("size"),)
         shape = tuple(size[0]) if len(size) == 1 and isinstance(size[0], (tuple, list, torch.Size)) else size
-        if generator is None and len(shape) >= 1 and shape[0] == batch and not kwargs.get("out"):
-            return rows(shape, dtype, device)
+        mine = generators(shape)
+        if mine is not None and generator is None and not kwargs.get("out"):
+            return rows(mine, shape, dtype, device)
         return randn(*size, generator=generator, dtype=dtype, device=device, **kwargs)
 
     def our_randn_like(tensor: Any, **kwargs: Any) -> Any:
-        if tensor.dim() >= 1 and tensor.shape[0] == batch and "generator" not in kwargs:
-            return rows(tensor.shape, kwargs.get("dtype", tensor.dtype), kwargs.get("device", tensor.device))
+        mine = generators(tensor.shape)
+        if mine is not None and "generator" not in kwargs:
+            return rows(mine, tensor.shape, kwargs.get("dtype", tensor.dtype), kwargs.get("device", tensor.device))
         return randn_like(tensor, **kwargs)
 
     def our_normal(*args: Any, **kwargs: Any) -> Any:
         size = kwargs.get("size")
+        mine = generators(size) if size is not None else None
         plain = kwargs.get("mean", args[0] if args else None) == 0.0 and kwargs.get("std", 1.0) == 1.0
-        if size is not None and plain and kwargs.get("generator") is None and len(size) >= 1 and size[0] == batch:
-            return rows(size, kwargs.get("dtype"), kwargs.get("device"))
+        if mine is not None and plain and kwargs.get("generator") is None:
+            return rows(mine, size, kwargs.get("dtype"), kwargs.get("device"))
         return normal(*args, **kwargs)
 
     torch.randn, torch.randn_like, torch.normal = our_randn, our_randn_like, our_normal
-    try:
-        yield
-    finally:
-        torch.randn, torch.randn_like, torch.normal = randn, randn_like, normal
+
+
+def _restore_torch_draws() -> None:
+    import torch
+
+    global _torch_draws
+    assert _torch_draws is not None
+    torch.randn, torch.randn_like, torch.normal = _torch_draws
+    _torch_draws = None
 
 
 @contextlib.contextmanager

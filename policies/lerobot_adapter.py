@@ -183,8 +183,11 @@ class LeRobotPolicy:
         every_step = getattr(config, "temporal_ensemble_coeff", None) is not None
         self.n_action_steps = 1 if every_step else int(getattr(config, "n_action_steps", 1))
         self._env_preprocessor = libero_env_preprocessor()
-        # Episodes plan together only through LeRobot's per-episode queues (ACT's ensembler keeps its own state).
-        self.batches = hasattr(policy, "_queues") and not every_step
+        # Episodes plan together only through LeRobot's per-episode queues (ACT's ensembler keeps its own state;
+        # pi0's family plans from the `_action_queue` it keeps beside its `_queues`).
+        self.batches = hasattr(policy, "_queues") and not hasattr(policy, "_action_queue") and not every_step
+        # Such a policy's reset only makes empty queues: `begin_episode` makes them itself, of these lengths.
+        self._queue_lengths = {key: q.maxlen for key, q in policy._queues.items()} if self.batches else {}
         self._episode: EpisodeState | None = None
         self._transposed: dict[int, Any] = {}  # weight copies of `_few_row_linears`, made at the first batched plan
 
@@ -197,6 +200,7 @@ class LeRobotPolicy:
         """Every task is accepted: a learned policy pursues whatever the instruction says."""
 
     def reset(self, seed: np.random.SeedSequence, task: TaskInfo) -> None:
+        self.policy.reset()  # LeRobot's own, as lerobot-eval calls it (TLC-DiT's also forgets its feature maps)
         self._episode = self.begin_episode(seed, task)
 
     def needs_frame(self, step: int) -> bool:
@@ -215,8 +219,11 @@ class LeRobotPolicy:
 
         generator = torch.Generator().manual_seed(int(seed.generate_state(1)[0]))
         torch.manual_seed(int(seed.generate_state(2)[1]))  # what else LeRobot might draw (not the sampling noise)
-        self.policy.reset()
-        queues = getattr(self.policy, "_queues", None)
+        if self.batches:  # the queues LeRobot's reset would make; the policy untouched (a server may be planning)
+            queues = {key: deque(maxlen=length) for key, length in self._queue_lengths.items()}
+        else:
+            self.policy.reset()
+            queues = getattr(self.policy, "_queues", None)
         return EpisodeState(generator, queues, deque(maxlen=self.n_obs_steps))
 
     def act_batch(

@@ -304,12 +304,13 @@ def _served_sections(
             results.setdefault("serve", []).append(comparison)
             _print_comparison(console, comparison)
         sessions = 4
-        rates = perf_serve.server_load(name, folder, sessions, (1, sessions), image_size=setup.image_size)
+        settings = ((1, 1), (sessions, 1), (1, 2), (sessions // 2, 2))
+        rates = perf_serve.server_load(name, folder, sessions, settings, image_size=setup.image_size)
         table = Table(title=f"tlcbench serve alone, {sessions} synthetic sessions ({label})", title_justify="left")
-        for column in ("--max-batch", "requests/s", "vs batch 1"):
+        for column in ("--max-batch", "--inference-threads", "requests/s", "vs batch 1, 1 thread"):
             table.add_column(column)
-        for batch, rate in rates.items():
-            table.add_row(str(batch), f"{rate:.1f}", f"x{rate / rates[1]:.2f}")
+        for (batch, threads), rate in rates.items():
+            table.add_row(str(batch), str(threads), f"{rate:.1f}", f"x{rate / rates[(1, 1)]:.2f}")
         console.print(table)
 
 

@@ -31,6 +31,13 @@ def serve(
     batch_wait_ms: Annotated[
         float, typer.Option(help="Longest wait for a batch to fill, in milliseconds (0: take what has arrived).")
     ] = 0.0,
+    inference_threads: Annotated[
+        int,
+        typer.Option(
+            help="Batches run at once, each by its own copy of the policy in its own thread, the CPU's cores shared "
+            "among them (on a CPU, 2 plans at once outrun 1 plan on every core; each copy costs the policy's memory)."
+        ),
+    ] = 1,
     seed: SeedOption = 0,
     device: Annotated[str | None, typer.Option(help="Torch device of a LeRobot policy (default: cuda if any).")] = None,
 ) -> None:
@@ -53,6 +60,8 @@ def serve(
         fail(f"--max-batch must be at least 1, got {max_batch}")
     if batch_wait_ms < 0:
         fail(f"--batch-wait-ms must not be negative, got {batch_wait_ms}")
+    if inference_threads < 1:
+        fail(f"--inference-threads must be at least 1, got {inference_threads}")
     if seed < 0:
         fail(f"--seed must be non-negative, got {seed}")
     api_key = os.environ.get(API_KEY_ENV) or None
@@ -61,7 +70,7 @@ def serve(
     options = {"device": device} if device is not None else {}
     loaded = build_policy_or_fail(policy, checkpoint, **options)
     try:
-        model = ServedModel(loaded)
+        model = ServedModel(loaded, lanes=inference_threads)
         server = PolicyServer(
             model, host=host, port=port, max_batch=max_batch, batch_wait_ms=batch_wait_ms, api_key=api_key, seed=seed
         )
@@ -71,7 +80,8 @@ def serve(
     def ready(bound: int) -> None:
         who = loaded.identity
         named = f"{who.name} ({who.checkpoint or 'no checkpoint'}, config {who.config_digest or '-'})"
-        typer.echo(f"serving {named} on ws://{host}:{bound}, batches of up to {max_batch}", err=True)
+        threads = f", {inference_threads} inference threads" if inference_threads > 1 else ""
+        typer.echo(f"serving {named} on ws://{host}:{bound}, batches of up to {max_batch}{threads}", err=True)
         typer.echo(f"ws://{host}:{bound}", err=False)  # the address alone on stdout, for scripts
 
     try:
@@ -79,10 +89,12 @@ def serve(
     except OSError as exc:
         fail(f"cannot listen on {host}:{port}: {exc.strerror or exc}")
     finally:
+        model.close()
         loaded.close()
     if server.batches:
         requests, batches = sum(server.batches), len(server.batches)
-        typer.echo(f"served {requests} requests in {batches} batches (mean {requests / batches:.2f})", err=True)
+        lanes = f", {' + '.join(map(str, server.lane_batches))} by thread" if inference_threads > 1 else ""
+        typer.echo(f"served {requests} requests in {batches} batches (mean {requests / batches:.2f}{lanes})", err=True)
 
 
 def register(app: typer.Typer) -> None:

@@ -17,7 +17,11 @@ client that opens one connection per episode gets the same actions every time. t
 `tlcbench.episode/1`, listed in the metadata) starts each episode with the client's seed and sends the suite's
 observation of every step, images only when the policy reads them: an episode served so is the in-process one.
 
-Everything here runs in the server's one inference thread (`server.py`): a LeRobot policy is not thread-safe.
+A LeRobot policy is not thread-safe (a plan swaps the episode's queues into it): with `lanes` > 1 a shared
+policy is copied once per lane, and `act` naming a lane runs in that lane's one inference thread (`server.py`); an
+episode's state is its session's, so any lane may act for it, and its actions are the same. Opening, beginning
+and closing a session touch no lane's policy (a shared policy's `begin_episode` makes the episode's queues
+itself; a copied one's is the session's own), so they run beside the plans, not after them.
 """
 
 from __future__ import annotations
@@ -87,13 +91,18 @@ def observation_from_openpi(request: Mapping[str, Any], cameras: Sequence[str]) 
 class ServedModel:
     """A policy of the registry, served to many sessions (see the module docstring)."""
 
-    def __init__(self, policy: Policy) -> None:
+    def __init__(self, policy: Policy, lanes: int = 1) -> None:
         if getattr(policy, "needs_privileged_state", False):
             raise ValueError(f"policy '{policy.identity.name}' reads the simulator's state: it cannot be served")
         if getattr(policy, "takes_url", False):
             raise ValueError(f"policy '{policy.identity.name}' is itself behind a server: serve the model directly")
+        if lanes < 1:
+            raise ValueError(f"--inference-threads must be at least 1, got {lanes}")
         self.policy = policy
         self.shared = callable(getattr(policy, "begin_episode", None)) and bool(getattr(policy, "batches", False))
+        # One copy a lane (the first is the policy itself); a policy copied per session needs none.
+        self._lanes = [policy, *(copy.deepcopy(policy) for _ in range(lanes - 1) if self.shared)]
+        self.lanes = lanes
         self.chunk = max(1, int(getattr(policy, "n_action_steps", 1)))
         self.cameras = tuple(policy.cameras)
         self._ids = itertools.count(1)
@@ -115,6 +124,12 @@ class ServedModel:
             "extensions": list(extensions),
         }
 
+    def close(self) -> None:
+        """Free the lanes' copies (the policy given stays its owner's to close)."""
+        for copied in self._lanes[1:]:
+            copied.close()
+        del self._lanes[1:]
+
     def _pixel_keys(self) -> set[str]:
         return {PIXEL_OF_CAMERA[camera] for camera in self.cameras}
 
@@ -132,6 +147,9 @@ class ServedModel:
             session.policy.close()
             session.policy = None
 
+    def _lane(self, lane: int) -> Any:
+        return self._lanes[lane % len(self._lanes)]
+
     def begin(self, session: Session, seed: np.random.SeedSequence, task: TaskInfo) -> bool:
         """Start the session's next episode; whether its first observation must carry images."""
         if self.shared:
@@ -147,35 +165,35 @@ class ServedModel:
 
     # -- Acting --
 
-    def act(self, rows: Sequence[Row]) -> list[np.ndarray | Exception]:
+    def act(self, rows: Sequence[Row], lane: int = 0) -> list[np.ndarray | Exception]:
         """Each row's next action, or the exception its own call raised (the others' are unaffected): the rows
-        are planned in one batched call where the policy can, each alone after a batched call that raised."""
+        are planned in one batched call where the policy can, each alone after a batched call that raised; in
+        `lane`'s thread."""
         if not all(row.session.started for row in rows):  # each such row's own error; the others are acted on
-            acted = iter(self.act([row for row in rows if row.session.started]))
+            acted = iter(self.act([row for row in rows if row.session.started], lane))
             early = "a step before the episode started"
             return [next(acted) if r.session.started else RequestError(early) for r in rows]
         results: list[np.ndarray | Exception]
+        policy = self._lane(lane)
         if self.shared and len(rows) > 1:
             try:
-                actions = self.policy.act_batch(  # type: ignore[attr-defined]
+                actions = policy.act_batch(
                     [r.session.state for r in rows], [r.observation for r in rows], [r.instruction for r in rows]
                 )
                 results = list(actions)
             except Exception:
-                results = [self._act_one(row) for row in rows]  # one row's input may be what raised
+                results = [self._act_one(policy, row) for row in rows]  # one row's input may be what raised
         else:
-            results = [self._act_one(row) for row in rows]
+            results = [self._act_one(policy, row) for row in rows]
         for row, result in zip(rows, results, strict=True):
             if not isinstance(result, Exception):
                 row.session.step += 1
         return results
 
-    def _act_one(self, row: Row) -> np.ndarray | Exception:
+    def _act_one(self, policy: Any, row: Row) -> np.ndarray | Exception:
         try:
             if self.shared:
-                return self.policy.act_batch(  # type: ignore[attr-defined]
-                    [row.session.state], [row.observation], [row.instruction]
-                )[0]
+                return policy.act_batch([row.session.state], [row.observation], [row.instruction])[0]
             return np.asarray(row.session.policy.act(row.observation, row.instruction), dtype=np.float64)
         except Exception as exc:
             return exc

@@ -7,10 +7,13 @@ connection's episode only. `GET /healthz` answers 200 before any upgrade. Nothin
     server = PolicyServer(ServedModel(policy), host="127.0.0.1", port=8000, max_batch=8, batch_wait_ms=5)
     asyncio.run(server.run())
 
-Batching: every session's request joins one queue; the inference thread takes up to `max_batch` of them at a time,
+Batching: every session's request joins one queue; an inference thread takes up to `max_batch` of them at a time,
 waiting at most `batch_wait_ms` for a batch to fill, and acts for them in one call (`ServedModel.act`). While a
-batch runs, the next one gathers. Inference never runs on the event loop, so a slow batch holds up no handshake,
-health check or disconnect, and a session's failing row ends only that session's episode.
+batch runs, the next one gathers. With the model's `lanes` > 1, as many inference threads each take their own
+batches from the queue, each with its own copy of the policy: on a CPU two plans at once use its cores better
+than one plan on all of them (docs/serving.md). Sessions are opened, begun and closed on a thread of their own,
+so an episode starts while plans run. Inference never runs on the event loop, so a slow batch holds up no
+handshake, health check or disconnect, and a session's failing row ends only that session's episode.
 
 Security: loopback unless another host is asked for; with an API key, an upgrade without `Authorization: Api-Key
 <key>` (openpi's client header) is refused with 401; frames over `max_bytes` are refused by the websocket layer;
@@ -51,6 +54,16 @@ class _Request:
     done: asyncio.Future[Any] = field(default_factory=lambda: asyncio.get_running_loop().create_future())
 
 
+def _cores_shared(lanes: int) -> Callable[[], None] | None:
+    """What each inference thread runs first: with several, torch's intra-op threads of each are its share of the
+    cores (torch's setting is per thread: MKL's and OpenMP's; one plan a core outruns two plans on both here)."""
+    torch = sys.modules.get("torch")  # imported by the policy if it is a torch one
+    if lanes == 1 or torch is None:
+        return None
+    share = max(1, torch.get_num_threads() // lanes)
+    return lambda: torch.set_num_threads(share)
+
+
 class PolicyServer:
     """Serves one `ServedModel` on openpi's websocket wire (see the module docstring)."""
 
@@ -79,9 +92,17 @@ class PolicyServer:
         self._api_key = api_key
         self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.metadata = model.metadata([EPISODE_EXTENSION])
-        self._thread = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="tlcbench-inference")
+        self._threads = [
+            concurrent.futures.ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix=f"tlcbench-inference-{lane}", initializer=_cores_shared(model.lanes)
+            )
+            for lane in range(model.lanes)
+        ]
         self._queue: asyncio.Queue[_Request] | None = None
         self.batches: list[int] = []  # the size of every batch run (perf and tests read it)
+        self.lane_batches = [0] * model.lanes  # how many batches each inference thread ran
+        # Sessions opened, begun and closed in order, beside the plans (they touch no lane's policy: model.py).
+        self._sessions_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tlcbench-sessions")
         self.sessions = 0  # connections open now
         self._stop: Callable[[], Any] | None = None
 
@@ -98,7 +119,7 @@ class PolicyServer:
             with contextlib.suppress(NotImplementedError, RuntimeError):  # not in the main thread
                 loop.add_signal_handler(signum, self._stop)
         self._queue = asyncio.Queue()
-        batcher = asyncio.create_task(self._batch_loop())
+        batchers = [asyncio.create_task(self._batch_loop(lane)) for lane in range(len(self._threads))]
         async with serve(
             self._handle,
             self.host,
@@ -112,17 +133,21 @@ class PolicyServer:
             if ready is not None:
                 ready(self.port)
             await stop
-        batcher.cancel()
-        self._thread.shutdown(wait=False, cancel_futures=True)
+        for batcher in batchers:
+            batcher.cancel()
+        for thread in [*self._threads, self._sessions_thread]:
+            thread.shutdown(wait=False, cancel_futures=True)
 
     def stop(self) -> None:
         """End `run` (from any thread)."""
         if self._stop is not None:
             self._stop()
 
-    async def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
-        """`fn(*args)` on the inference thread (every touch of the policy happens there)."""
-        return await asyncio.get_running_loop().run_in_executor(self._thread, fn, *args)
+    async def _call(self, lane: int | None, fn: Callable[..., Any], *args: Any) -> Any:
+        """`fn(*args)` on `lane`'s inference thread (every touch of that lane's policy happens there), or with
+        `lane` None on the sessions' thread."""
+        thread = self._sessions_thread if lane is None else self._threads[lane]
+        return await asyncio.get_running_loop().run_in_executor(thread, fn, *args)
 
     def _process_request(self, connection: Any, request: Any) -> Any:
         if request.path.split("?")[0] == "/healthz":
@@ -138,7 +163,7 @@ class PolicyServer:
     async def _handle(self, connection: Any) -> None:
         from websockets.exceptions import ConnectionClosed
 
-        session = await self._call(self.model.open_session)
+        session = await self._call(None, self.model.open_session)
         self.sessions += 1
         try:
             await connection.send(encode(self.metadata))
@@ -153,7 +178,7 @@ class PolicyServer:
         except ConnectionClosed:
             pass  # the client left, mid-episode or not: its session is freed below
         finally:
-            await self._call(self.model.close_session, session)
+            await self._call(None, self.model.close_session, session)
             self.sessions -= 1
 
     async def _answer(self, session: Session, frame: Any) -> dict[str, Any]:
@@ -170,7 +195,7 @@ class PolicyServer:
             if not isinstance(start, dict):
                 raise RequestError("tlcbench/episode_start must be a map of seed and task")
             seed, task = seed_from_wire(start.get("seed")), task_from_wire(start.get("task"))
-            needs_frame = await self._call(self.model.begin, session, seed, task)
+            needs_frame = await self._begin(session, seed, task)
             return {"tlcbench/needs_frame": needs_frame}
         prompt = message.get("prompt")
         if not isinstance(prompt, str):
@@ -187,7 +212,7 @@ class PolicyServer:
         else:  # openpi's LIBERO request: an episode per connection, from the server's seed
             if not session.started:
                 task = TaskInfo("served", 0, prompt, prompt)
-                await self._call(self.model.begin, session, np.random.SeedSequence(self.seed), task)
+                await self._begin(session, np.random.SeedSequence(self.seed), task)
             observation = observation_from_openpi(message, self.model.cameras)
             request = _Request(Row(session, observation, prompt), self.model.chunk, native=False)
         assert self._queue is not None
@@ -199,9 +224,12 @@ class PolicyServer:
             reply["tlcbench/needs_frame"] = needs_frame
         return reply
 
+    async def _begin(self, session: Session, seed: np.random.SeedSequence, task: TaskInfo) -> bool:
+        return bool(await self._call(None, self.model.begin, session, seed, task))
+
     # -- Batches --
 
-    async def _batch_loop(self) -> None:
+    async def _batch_loop(self, lane: int) -> None:
         assert self._queue is not None
         loop = asyncio.get_running_loop()
         while True:
@@ -216,8 +244,9 @@ class PolicyServer:
                 except (TimeoutError, asyncio.QueueEmpty):
                     break
             self.batches.append(len(batch))
+            self.lane_batches[lane] += 1
             try:
-                outcomes = await self._call(self._run_batch, batch)
+                outcomes = await self._call(lane, self._run_batch, batch, lane)
             except Exception as exc:  # nothing the rows did: every one of them learns it
                 outcomes = [exc] * len(batch)
             for request, outcome in zip(batch, outcomes, strict=True):
@@ -228,7 +257,7 @@ class PolicyServer:
                 else:
                     request.done.set_result(outcome)
 
-    def _run_batch(self, batch: list[_Request]) -> list[Any]:
+    def _run_batch(self, batch: list[_Request], lane: int) -> list[Any]:
         """Each request's (actions, needs_frame of the next step) or its exception; on the inference thread.
 
         An openpi request takes the policy's chunk: the same observation acted on `calls` times (the first call
@@ -239,7 +268,7 @@ class PolicyServer:
             live = [i for i, r in enumerate(batch) if r.calls > round_ and i not in failed]
             if not live:
                 break
-            for i, result in zip(live, self.model.act([batch[i].row for i in live]), strict=True):
+            for i, result in zip(live, self.model.act([batch[i].row for i in live], lane), strict=True):
                 if isinstance(result, Exception):
                     failed[i] = result
                 else:

@@ -6,9 +6,9 @@ remote: one worker's episodes per hour with the policy in process against the sa
         and a one-observation-step policy in process against the same checkpoint behind vla-eval 0.8.0's own
         LeRobot bridge (`python -m vla_eval.model_servers.lerobot`; its protocol: one observation every step).
 serve:  N worker processes, each with its own policy, against N workers that load no policy sharing one server
-        (batch 1 and batch N x K), with the peak memory of a simulator worker and of the server; and the server
-        alone under S synthetic sessions (requests per second against its batch size), the figure that sizes a
-        deployment: how many simulators keep one server busy.
+        (batch 1; batch N x K; batch 1 with N inference threads), with the peak memory of a simulator worker and
+        of the server; and the server alone under S synthetic sessions (requests per second against its batch
+        size and inference threads), the figure that sizes a deployment: how many simulators keep one server busy.
 
     with serving("multi_task_dit", checkpoint, max_batch=4) as server: ...   # `tlcbench serve` in a subprocess
 
@@ -69,10 +69,12 @@ class Served:
 
 
 @contextlib.contextmanager
-def serving(name: str, checkpoint: Path | None, max_batch: int = 1, batch_wait_ms: float = 0.0) -> Iterator[Served]:
+def serving(name: str, checkpoint: Path | None, max_batch: int = 1, batch_wait_ms: float = 0.0,
+            inference_threads: int = 1) -> Iterator[Served]:  # fmt: skip
     """`tlcbench serve` of a policy on a free loopback port, for the duration of the block."""
     command = [str(Path(sys.executable).with_name("tlcbench")), "serve", "--policy", name, "--port", "0"]
     command += ["--max-batch", str(max_batch), "--batch-wait-ms", str(batch_wait_ms)]
+    command += ["--inference-threads", str(inference_threads)]
     if checkpoint is not None:
         command += ["--checkpoint", str(checkpoint)]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -269,53 +271,71 @@ def request_overhead(size: int = 224, requests: int = 50) -> dict[str, float]:
 # -- serve --
 
 
+# The shared server's settings timed against each worker with its own policy: (max batch, episodes in lockstep a
+# worker, inference threads); None stands for the number of workers (one a worker's share of the batch or cores).
+SHARED_SETTINGS: tuple[tuple[int | None, int, int | None], ...] = ((1, 1, 1), (None, 2, 1), (1, 1, None))
+
+
 def serve_scaling(
     setup: PerfSetup, name: str, checkpoint: Path, workers: int = 2, envs_per_worker: int = 2
 ) -> list[Comparison]:
     """`workers` simulator processes each with its own policy, against as many that share one server: at batch
-    1 (one episode a worker) and at batch workers x envs_per_worker (that many episodes in lockstep a worker)."""
+    1 (one episode a worker), at batch workers x envs_per_worker (that many episodes in lockstep a worker), and at
+    batch 1 with an inference thread a worker. The own-policy side is timed once a repeat, beside every shared one
+    (their order reversed every other repeat, the inference threads' next to it either way)."""
     from tlcbench.bench.executors import WorkerSetup, build_policy
-    from tlcbench.policies.remote import OpenPIPolicy
 
     local = build_policy(name, str(checkpoint))
     identity = local.identity
     local.close()
-    peaks: dict[str, tuple[float, float]] = {}
-    comparisons = []
+    settings = [(batch or workers * envs_per_worker, k if batch is None else 1, threads or workers)
+                for batch, k, threads in SHARED_SETTINGS]  # fmt: skip
     own = WorkerSetup(suite=setup.suite, policy=name, checkpoint=str(checkpoint))
-    for batch, k in ((1, 1), (workers * envs_per_worker, envs_per_worker)):
-        label = f"shared server, batch {batch}"
-        with serving(name, checkpoint, max_batch=batch, batch_wait_ms=2.0 if batch > 1 else 0.0) as server:
-            probe = OpenPIPolicy(url=server.url)
-            remote_identity = probe.identity
-            probe.close()
-            shared = WorkerSetup(suite=setup.suite, policy="openpi", policy_options=(("url", server.url),),
-                                 envs_per_worker=k)  # fmt: skip
-            sides = {"own": (own, identity), label: (shared, remote_identity)}
-            mine, theirs = alternate(
-                setup.repeats, _rate_of(setup, sides, "own", workers, server.pid, peaks),
-                _rate_of(setup, sides, label, workers, server.pid, peaks),
-            )  # fmt: skip
+    peaks: dict[Any, tuple[float, float]] = {}
+    rates: dict[Any, list[float]] = {"own": [], **{setting: [] for setting in settings}}
+
+    def measure(side: Any) -> None:
+        if side == "own":
+            rate, worker_mb, _ = pool_rate(setup, own, workers, identity)
+            server_mb = 0.0
+        else:
+            batch, k, threads = side
+            wait = 2.0 if batch > 1 else 0.0
+            with serving(name, checkpoint, max_batch=batch, batch_wait_ms=wait, inference_threads=threads) as server:
+                shared = WorkerSetup(suite=setup.suite, policy="openpi", policy_options=(("url", server.url),),
+                                     envs_per_worker=k)  # fmt: skip
+                rate, worker_mb, server_mb = pool_rate(setup, shared, workers, _identity(server), [server.pid])
+        rates[side].append(rate)
+        previous = peaks.get(side, (0.0, 0.0))
+        peaks[side] = (max(worker_mb, previous[0]), max(server_mb, previous[1]))
+
+    # The inference threads' setting beside the own-policy side in either order: the one the goal is about.
+    order = ["own", settings[-1], *settings[:-1]]
+    for repeat in range(setup.repeats):
+        for side in order[:: 1 if repeat % 2 == 0 else -1]:
+            measure(side)
+    comparisons = []
+    for batch, k, threads in settings:
+        label = f"shared server, batch {batch}" + (f", {threads} inference threads" if threads > 1 else "")
         comparisons.append(Comparison(
-            f"{workers} workers sharing one server (batch {batch}, {k} episode(s) a worker) vs each its own policy",
-            "own policy", label, tuple(mine), tuple(theirs), unit="episodes/hour", higher_is_better=True,
-            notes={"worker_peak_mb_own_policy": peaks["own"][0], "worker_peak_mb_shared": peaks[label][0],
-                   "server_peak_mb": peaks[label][1]},
+            f"{workers} workers sharing one server (batch {batch}, {k} episode(s) a worker, {threads} inference "
+            f"thread(s)) vs each its own policy", "own policy", label, tuple(rates["own"]),
+            tuple(rates[(batch, k, threads)]), unit="episodes/hour", higher_is_better=True,
+            notes={"worker_peak_mb_own_policy": peaks["own"][0], "worker_peak_mb_shared": peaks[(batch, k, threads)][0],
+                   "server_peak_mb": peaks[(batch, k, threads)][1]},
         ))  # fmt: skip
     return comparisons
 
 
-def _rate_of(setup: PerfSetup, sides: dict[str, tuple[Any, Any]], label: str, workers: int, server_pid: int,
-             peaks: dict[str, tuple[float, float]]) -> Any:  # fmt: skip
-    """A measurement of one side of `serve_scaling` (its peaks noted in `peaks`)."""
+def _identity(server: Served) -> Any:
+    """The served policy's identity, as a client reads it from the server's metadata."""
+    from tlcbench.policies.remote import OpenPIPolicy
 
-    def run() -> float:
-        worker_setup, identity = sides[label]
-        rate, worker_mb, server_mb = pool_rate(setup, worker_setup, workers, identity, [server_pid])
-        peaks[label] = (max(worker_mb, peaks.get(label, (0.0, 0.0))[0]), server_mb)
-        return rate
-
-    return run
+    probe = OpenPIPolicy(url=server.url)
+    try:
+        return probe.identity
+    finally:
+        probe.close()
 
 
 def _synthetic_session(url: str, i: int, image_size: int, counts: list[int], stop: threading.Event,
@@ -342,13 +362,14 @@ def _synthetic_session(url: str, i: int, image_size: int, counts: list[int], sto
         link.close()
 
 
-def server_load(name: str, checkpoint: Path, sessions: int, batches: tuple[int, ...], seconds: float = 10.0,
-                image_size: int = 224) -> dict[int, float]:  # fmt: skip
+def server_load(name: str, checkpoint: Path, sessions: int, settings: tuple[tuple[int, int], ...],
+                seconds: float = 10.0, image_size: int = 224) -> dict[tuple[int, int], float]:  # fmt: skip
     """Requests per second of one `tlcbench serve` under `sessions` synthetic clients (threads of this process,
-    frames sent when the policy reads them), for each batch size."""
-    rates: dict[int, float] = {}
-    for batch in batches:
-        with serving(name, checkpoint, max_batch=batch, batch_wait_ms=2.0 if batch > 1 else 0.0) as server:
+    frames sent when the policy reads them), for each (max batch, inference threads) of `settings`."""
+    rates: dict[tuple[int, int], float] = {}
+    for batch, lanes in settings:
+        wait = 2.0 if batch > 1 else 0.0
+        with serving(name, checkpoint, max_batch=batch, batch_wait_ms=wait, inference_threads=lanes) as server:
             counts, stop, started = [0] * sessions, threading.Event(), threading.Barrier(sessions + 1)
             threads = [
                 threading.Thread(target=_synthetic_session, args=(server.url, i, image_size, counts, stop, started),
@@ -366,7 +387,7 @@ def server_load(name: str, checkpoint: Path, sessions: int, batches: tuple[int, 
                 elapsed < seconds or sum(counts) - before < 16 * sessions
             ):
                 time.sleep(0.2)
-            rates[batch] = (sum(counts) - before) / (time.perf_counter() - t0)
+            rates[(batch, lanes)] = (sum(counts) - before) / (time.perf_counter() - t0)
             stop.set()
             for thread in threads:
                 thread.join(60)

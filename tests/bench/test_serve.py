@@ -2,16 +2,17 @@
 
 What a user relies on: openpi's own client (the real `openpi-client` 0.1.2, in .venv-openpi) gets from the server
 the actions the policy gives in process, through tlcbench's extension and through openpi's plain LIBERO request;
-LIBERO episodes served at batch 1 are the in-process episodes action for action; batching across sessions keeps
-outcomes and steps; one session's NaN or exception ends only its episode, a client that leaves frees its session;
-a server killed and restarted during a 2-worker run loses and duplicates nothing.
-"""
+LIBERO episodes served at batch 1 are the in-process episodes action for action, also two at once by two
+inference threads; batching across sessions keeps outcomes and steps; bad options are refused in one line; one
+session's NaN or exception ends only its episode, a client that leaves frees its session; a server killed and
+restarted during a 2-worker run loses and duplicates nothing."""
 
 from __future__ import annotations
 
 import contextlib
 import json
 import os
+import re
 import signal
 import subprocess
 import threading
@@ -24,7 +25,9 @@ import numpy as np
 import pytest
 from cli_helpers import ENV, TLCBENCH, stored_records
 from served_helpers import noted_episodes, outcome
+from typer.testing import CliRunner
 
+from tlcbench.bench.cli import app
 from tlcbench.bench.registry import POLICIES
 from tlcbench.bench.serving.model import ServedModel
 from tlcbench.bench.serving.server import PolicyServer
@@ -72,6 +75,16 @@ def _serving(checkpoint: Path, *args: str, port: int = 0, log: Path | None = Non
                 process.wait()
         if log is not None:
             stderr.close()  # type: ignore[union-attr]
+
+
+@pytest.fixture(scope="module")
+def in_process(checkpoint: Path) -> tuple[list[dict], dict[tuple, list[np.ndarray]]]:
+    """The records and actions of 2 episodes of 10 steps with the policy in process."""
+    local = POLICIES.get("multi_task_dit")(checkpoint=str(checkpoint))
+    try:
+        return noted_episodes(local)
+    finally:
+        local.close()
 
 
 @pytest.fixture(scope="module")
@@ -148,11 +161,9 @@ def test_openpis_own_client_gets_the_in_process_actions(served: str, checkpoint:
 
 @pytest.mark.slow
 def test_libero_episodes_served_are_the_in_process_ones_and_batching_keeps_outcomes(
-    served: str, checkpoint: Path
+    served: str, in_process: tuple[list[dict], dict[tuple, list[np.ndarray]]]
 ) -> None:
-    local = POLICIES.get("multi_task_dit")(checkpoint=str(checkpoint))
-    expected, expected_actions = noted_episodes(local)
-    local.close()
+    expected, expected_actions = in_process
     remote = OpenPIPolicy(url=served)
     try:
         records, actions = noted_episodes(remote)
@@ -170,6 +181,58 @@ def test_libero_episodes_served_are_the_in_process_ones_and_batching_keeps_outco
             np.testing.assert_allclose(np.stack(batched_actions[seed]), np.stack(taken), atol=1e-5)
     finally:
         remote.close()
+
+
+def test_two_inference_threads_serve_two_episodes_at_once_with_the_in_process_actions(
+    checkpoint: Path, in_process: tuple[list[dict], dict[tuple, list[np.ndarray]]], tmp_path: Path
+) -> None:
+    expected, expected_actions = in_process
+    log = tmp_path / "server.log"
+    with _serving(checkpoint, "--inference-threads", "2", log=log) as (url, _):
+        remote = OpenPIPolicy(url=url)
+        try:  # two episodes in lockstep, each on its connection: each batch of one, on whichever thread is free
+            records, actions = noted_episodes(remote, k=2)
+        finally:
+            remote.close()
+    assert [outcome(r) for r in records] == [outcome(r) for r in expected]
+    for seed, taken in expected_actions.items():  # bit for bit: each thread its own copy, each episode its noise
+        np.testing.assert_array_equal(np.stack(actions[seed]), np.stack(taken), err_msg=str(seed))
+    text = log.read_text()
+    assert "batches of up to 1, 2 inference threads" in text, text
+    by_thread = re.search(r"\(mean 1\.00, (\d+) \+ (\d+) by thread\)", text)
+    assert by_thread and min(int(n) for n in by_thread.groups()) > 0, text  # both threads served
+
+
+def test_an_episode_starts_without_touching_the_shared_policy(checkpoint: Path) -> None:
+    # The server begins episodes beside the plans of its inference threads: the policy's queues stay as they are.
+    policy = POLICIES.get("multi_task_dit")(checkpoint=str(checkpoint))
+    try:
+        model = ServedModel(policy)
+        assert model.shared
+        before = policy.policy._queues
+        session = model.open_session()
+        assert model.begin(session, SEED, TASK)  # a policy that reads images needs them at step 0
+        assert policy.policy._queues is before
+        queues = session.state.queues
+        assert {k: q.maxlen for k, q in queues.items()} == {k: q.maxlen for k, q in before.items()}
+        assert not any(queues.values()) and all(q is not before[k] for k, q in queues.items())
+    finally:
+        policy.close()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--max-batch", "0"], "--max-batch must be at least 1, got 0"),
+        (["--inference-threads", "0"], "--inference-threads must be at least 1, got 0"),
+        (["--batch-wait-ms", "-1"], "--batch-wait-ms must not be negative, got -1.0"),
+        (["--port", "70000"], "--port must be in 0..65535, got 70000"),
+    ],
+)
+def test_serve_refuses_bad_options_in_one_line(args: list[str], message: str) -> None:
+    result = CliRunner().invoke(app, ["serve", "--policy", "zero", *args])
+    assert result.exit_code == 2, result.output
+    assert result.stderr.strip().splitlines() == [f"error: {message}"]
 
 
 # -- Faults of one session --

@@ -1,8 +1,10 @@
 """Batched plans on the CPU run each vision tower once per episode (the same calls an episode makes alone), and from
-4 episodes on multiply the AdaLN rows by transposed copies of the weights."""
+4 episodes on multiply the AdaLN rows by transposed copies of the weights; each thread planning at once (a server's
+inference threads) draws its rows from its own episodes' generators."""
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import numpy as np
@@ -11,7 +13,7 @@ import torch
 
 from tlcbench.bench.registry import POLICIES
 from tlcbench.policies.base import TaskInfo
-from tlcbench.policies.batching import per_episode_calls, transposed_products
+from tlcbench.policies.batching import episode_noise, per_episode_calls, transposed_products
 from tlcbench.policies.libero_contract import synthetic_observation
 from tlcbench.policies.tiny import INSTRUCTIONS, TinyEncoders, tiny_settings
 
@@ -37,6 +39,42 @@ def test_per_episode_calls_split_episode_major_rows_and_restore_the_method() -> 
     seen.clear()
     inner(rows)
     assert seen == [6]
+
+
+def test_threads_inside_episode_noise_at_once_each_draw_from_their_own_generators() -> None:
+    def generators(*seeds: int) -> list[torch.Generator]:
+        return [torch.Generator().manual_seed(seed) for seed in seeds]
+
+    inside, drawn = threading.Barrier(3), threading.Barrier(3)
+    got: dict[str, torch.Tensor] = {}
+
+    def planner(name: str, seeds: tuple[int, ...]) -> None:
+        with episode_noise(generators(*seeds)):
+            inside.wait()  # every thread is inside before any draws
+            got[name] = torch.randn(len(seeds), 4)
+            drawn.wait()  # and none leaves before all have drawn
+
+    def outsider() -> None:
+        inside.wait()
+        torch.manual_seed(5)
+        got["outside"] = torch.randn(2, 4)  # the same leading dimension as planner a's, but no episode's draw
+        drawn.wait()
+
+    threads = [threading.Thread(target=planner, args=("a", (1, 2))), threading.Thread(target=planner, args=("b", (3,))),
+               threading.Thread(target=outsider)]  # fmt: skip
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(30)
+    for name, seeds in (("a", (1, 2)), ("b", (3,))):
+        expected = torch.stack([torch.randn(4, generator=g) for g in generators(*seeds)])
+        torch.testing.assert_close(got[name], expected, rtol=0, atol=0)
+    torch.manual_seed(5)
+    torch.testing.assert_close(got["outside"], torch.randn(2, 4), rtol=0, atol=0)
+    randn = torch.randn
+    with episode_noise(generators(1)):
+        assert torch.randn is not randn
+    assert torch.randn is randn  # torch's own once no thread is inside
 
 
 def _tower_inputs(policy: Any) -> tuple[list[Any], list[int]]:
