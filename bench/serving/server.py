@@ -99,6 +99,7 @@ class PolicyServer:
             for lane in range(model.lanes)
         ]
         self._queue: asyncio.Queue[_Request] | None = None
+        self._gathering: asyncio.Lock | None = None
         self.batches: list[int] = []  # the size of every batch run (perf and tests read it)
         self.lane_batches = [0] * model.lanes  # how many batches each inference thread ran
         # Sessions opened, begun and closed in order, beside the plans (they touch no lane's policy: model.py).
@@ -118,7 +119,7 @@ class PolicyServer:
         for signum in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):  # not in the main thread
                 loop.add_signal_handler(signum, self._stop)
-        self._queue = asyncio.Queue()
+        self._queue, self._gathering = asyncio.Queue(), asyncio.Lock()
         batchers = [asyncio.create_task(self._batch_loop(lane)) for lane in range(len(self._threads))]
         async with serve(
             self._handle,
@@ -229,10 +230,13 @@ class PolicyServer:
 
     # -- Batches --
 
-    async def _batch_loop(self, lane: int) -> None:
-        assert self._queue is not None
+    async def _gather(self) -> list[_Request]:
+        """The next batch: the first request waiting, and those arriving within `batch_wait_s` (up to
+        `max_batch`). One lane gathers at a time: an idle lane would otherwise take the second request of a
+        batch still filling, and two plans of one row each run where one plan of two was asked for."""
+        assert self._queue is not None and self._gathering is not None
         loop = asyncio.get_running_loop()
-        while True:
+        async with self._gathering:
             batch = [await self._queue.get()]
             deadline = loop.time() + self.batch_wait_s
             while len(batch) < self.max_batch:
@@ -243,6 +247,11 @@ class PolicyServer:
                         batch.append(self._queue.get_nowait())
                 except (TimeoutError, asyncio.QueueEmpty):
                     break
+        return batch
+
+    async def _batch_loop(self, lane: int) -> None:
+        while True:
+            batch = await self._gather()
             self.batches.append(len(batch))
             self.lane_batches[lane] += 1
             try:

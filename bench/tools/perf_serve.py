@@ -49,6 +49,7 @@ __all__ = [
     "serve_scaling",
     "server_load",
     "serving",
+    "shared_settings",
     "vlaeval_serving",
     "vlaeval_vs_in_process",
 ]
@@ -272,24 +273,25 @@ def request_overhead(size: int = 224, requests: int = 50) -> dict[str, float]:
 
 
 # The shared server's settings timed against each worker with its own policy: (max batch, episodes in lockstep a
-# worker, inference threads); None stands for the number of workers (one a worker's share of the batch or cores).
-SHARED_SETTINGS: tuple[tuple[int | None, int, int | None], ...] = ((1, 1, 1), (None, 2, 1), (1, 1, None))
+# worker, inference threads), as functions of the workers N and the episodes K a worker runs in lockstep when
+# batching: batch 1; batch N x K on one thread; batch 1 on a thread a worker; batch K on each of N threads (N x K
+# rows at once, a core each: on a CPU a batch of K on one core costs less than K plans of one).
+def shared_settings(workers: int, k: int) -> list[tuple[int, int, int]]:
+    return [(1, 1, 1), (workers * k, k, 1), (1, 1, workers), (k, k, workers)]
 
 
 def serve_scaling(
     setup: PerfSetup, name: str, checkpoint: Path, workers: int = 2, envs_per_worker: int = 2
 ) -> list[Comparison]:
-    """`workers` simulator processes each with its own policy, against as many that share one server: at batch
-    1 (one episode a worker), at batch workers x envs_per_worker (that many episodes in lockstep a worker), and at
-    batch 1 with an inference thread a worker. The own-policy side is timed once a repeat, beside every shared one
-    (their order reversed every other repeat, the inference threads' next to it either way)."""
+    """`workers` simulator processes each with its own policy, against as many that share one server in each
+    of `shared_settings`. The own-policy side is timed once a repeat, beside every shared one (their order
+    reversed every other repeat; the inference threads' settings next to it either way)."""
     from tlcbench.bench.executors import WorkerSetup, build_policy
 
     local = build_policy(name, str(checkpoint))
     identity = local.identity
     local.close()
-    settings = [(batch or workers * envs_per_worker, k if batch is None else 1, threads or workers)
-                for batch, k, threads in SHARED_SETTINGS]  # fmt: skip
+    settings = shared_settings(workers, envs_per_worker)
     own = WorkerSetup(suite=setup.suite, policy=name, checkpoint=str(checkpoint))
     peaks: dict[Any, tuple[float, float]] = {}
     rates: dict[Any, list[float]] = {"own": [], **{setting: [] for setting in settings}}
@@ -309,14 +311,15 @@ def serve_scaling(
         previous = peaks.get(side, (0.0, 0.0))
         peaks[side] = (max(worker_mb, previous[0]), max(server_mb, previous[1]))
 
-    # The inference threads' setting beside the own-policy side in either order: the one the goal is about.
-    order = ["own", settings[-1], *settings[:-1]]
+    # The inference threads' settings beside the own-policy side in either order: the ones the goal is about.
+    threaded = [setting for setting in settings if setting[2] > 1]
+    order = ["own", *threaded, *(setting for setting in settings if setting not in threaded)]
     for repeat in range(setup.repeats):
         for side in order[:: 1 if repeat % 2 == 0 else -1]:
             measure(side)
     comparisons = []
     for batch, k, threads in settings:
-        label = f"shared server, batch {batch}" + (f", {threads} inference threads" if threads > 1 else "")
+        label = f"shared server, batch {batch}" + (f" a thread, {threads} inference threads" if threads > 1 else "")
         comparisons.append(Comparison(
             f"{workers} workers sharing one server (batch {batch}, {k} episode(s) a worker, {threads} inference "
             f"thread(s)) vs each its own policy", "own policy", label, tuple(rates["own"]),

@@ -3,9 +3,10 @@
 What a user relies on: openpi's own client (the real `openpi-client` 0.1.2, in .venv-openpi) gets from the server
 the actions the policy gives in process, through tlcbench's extension and through openpi's plain LIBERO request;
 LIBERO episodes served at batch 1 are the in-process episodes action for action, also two at once by two
-inference threads; batching across sessions keeps outcomes and steps; bad options are refused in one line; one
-session's NaN or exception ends only its episode, a client that leaves frees its session; a server killed and
-restarted during a 2-worker run loses and duplicates nothing."""
+inference threads; batching across sessions keeps outcomes and steps, and with two threads a batch fills before
+the other thread takes a request; bad options are refused in one line; one session's NaN or exception ends only
+its episode, a client that leaves frees its session; a server killed and restarted during a 2-worker run loses
+and duplicates nothing."""
 
 from __future__ import annotations
 
@@ -311,6 +312,24 @@ def test_one_sessions_nan_or_exception_ends_only_its_episode_and_a_client_that_l
         finally:
             for client in clients.values():
                 client.close()
+
+
+def test_with_two_inference_threads_a_batch_fills_before_the_other_thread_takes_a_request() -> None:
+    # Two sessions' requests sent together: one thread gathers both, the idle one takes neither.
+    server = PolicyServer(ServedModel(RandomPolicy(), lanes=2), port=0, max_batch=2, batch_wait_ms=500)
+    observation = {"robot_state": {}}
+    with _in_thread(server) as url:
+        clients = [OpenPIPolicy(url=url) for _ in range(2)]
+        try:
+            for client in clients:
+                client.reset(np.random.SeedSequence(1), TaskInfo("s", 0, "ok", "ok"))
+            episodes = [c._episode for c in clients]
+            for _ in range(3):
+                clients[0].act_batch(episodes, [observation] * 2, ["ok"] * 2)
+        finally:
+            for client in clients:
+                client.close()
+    assert server.batches == [2, 2, 2]
 
 
 # -- A server killed during a run --
