@@ -3,10 +3,10 @@
 What a user relies on: openpi's own client (the real `openpi-client` 0.1.2, in .venv-openpi) gets from the server
 the actions the policy gives in process, through tlcbench's extension and through openpi's plain LIBERO request;
 LIBERO episodes served at batch 1 are the in-process episodes action for action, also two at once by two
-inference threads; batching across sessions keeps outcomes and steps, and with two threads a batch fills before
-the other thread takes a request; bad options are refused in one line; one session's NaN or exception ends only
-its episode, a client that leaves frees its session; a server killed and restarted during a 2-worker run loses
-and duplicates nothing."""
+inference threads; batching across sessions keeps outcomes and steps (two workers' sessions too), and with two
+threads a batch fills before the other thread takes a request; bad options are refused in one line; one
+session's NaN or exception ends only its episode, a client that leaves frees its session; a server killed and
+restarted during a 2-worker run loses and duplicates nothing."""
 
 from __future__ import annotations
 
@@ -333,6 +333,28 @@ def test_with_two_inference_threads_a_batch_fills_before_the_other_thread_takes_
 
 
 # -- A server killed during a run --
+
+
+@pytest.mark.slow
+def test_two_workers_against_one_batching_server_give_the_outcomes_of_batch_one(
+    checkpoint: Path, tmp_path: Path
+) -> None:
+    log, out = tmp_path / "server.log", tmp_path / "served"
+    with _serving(checkpoint, "--max-batch", "4", "--batch-wait-ms", "20", log=log) as (url, _):
+        run = subprocess.run([TLCBENCH, "run", "--policy", "openpi", "--url", url, "--suite", "libero_object",
+                              "--tasks", "0", "--episodes", "4", "--max-steps", "10", "--workers", "2",
+                              "--envs-per-worker", "2", "--out", str(out)],
+                             capture_output=True, text=True, env=ENV, timeout=600)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    served = {r["init_state"]: outcome(r) for r in stored_records(out)}
+    local = POLICIES.get("multi_task_dit")(checkpoint=str(checkpoint))
+    try:
+        expected, _ = noted_episodes(local, episodes=4)  # one at a time, in process
+    finally:
+        local.close()
+    assert len(served) == 4 and served == {r["init_state"]: outcome(r) for r in expected}
+    mean = re.search(r"in \d+ batches \(mean ([\d.]+)", log.read_text())
+    assert mean and float(mean.group(1)) > 1, log.read_text()[-2000:]  # the sessions were batched
 
 
 @pytest.mark.slow
