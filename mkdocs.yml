@@ -38,6 +38,7 @@ nav:
   - Scale and faults: scale.md
   - Performance: performance.md
   - Gymnasium use: gymnasium.md
+  - Fidelity to the field: fidelity.md
   - Development: development.md
   - Design notes: design-notes.md
   - CLI reference: cli.md

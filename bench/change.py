@@ -176,7 +176,10 @@ class ChangeMeter:
             if spec.official is not None and self._base_env is not None:
                 official = spec.official
                 env = self._base_env(str(official["base_suite"]), int(official["base_task_id"]), spec.image_size)
-            obs, _ = env.reset(seed=seed, options={"init_state": spec.init_state, "render": True})
+            options: dict[str, Any] = {"init_state": spec.init_state, "render": True}
+            if (stream := spec.fixture_stream()) is not None:  # the fixtures the episode itself gets
+                options["fixture_stream"] = stream
+            obs, _ = env.reset(seed=seed, options=options)
             look = first_look(obs, env, self._keys(env))
             # A graded episode's look (its own seed) serves it alone; an official one every variant of its base.
             if spec.official is not None:

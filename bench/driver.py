@@ -33,6 +33,7 @@ from typing import Any
 from tlcbench.bench.episodes import EpisodeSpec, RunSpec
 from tlcbench.bench.executors import Executor
 from tlcbench.bench.faults import is_infrastructure_error
+from tlcbench.bench.protocols import get_protocol
 from tlcbench.bench.store import ResultStore, StorageFullError
 from tlcbench.bench.videos import MEDIA_KEY
 from tlcbench.policies.base import PolicyIdentity, ServerInfo
@@ -110,6 +111,7 @@ def build_manifest(
         "run_id": run_id,
         "started_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "command": list(argv),
+        "protocol": get_protocol(spec.protocol).describe(),
         "versions": {package: _version(package) for package in VERSIONED_PACKAGES},
         "python": platform.python_version(),
         "git": git_revision(),

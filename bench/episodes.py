@@ -19,15 +19,20 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tlcbench.bench.protocols import DEFAULT_PROTOCOL, LEGACY_PROTOCOL, get_protocol
 from tlcbench.policies.base import PolicyIdentity, TaskInfo, json_digest
 
 if TYPE_CHECKING:
     from tlcbench.bench.suites.protocol import Suite
 
-__all__ = ["MAX_EPISODES", "EpisodeSpec", "PerturbationSpec", "RunSpec"]
+__all__ = ["MAX_EPISODES", "SEEDINGS", "EpisodeSpec", "PerturbationSpec", "RunSpec"]
 
 # LIBERO ships 50 init states per task; an episode index is an init state index.
 MAX_EPISODES = 50
+# How LIBERO's fixture placement is seeded: from each episode's own seed, or as the reference clients do, one
+# stream per task seeded with the run seed, its episodes (init states 0, 1, ...) drawing in order
+# (bench/suites/fixture_stream).
+SEEDINGS = ("episode", "task")
 
 
 @dataclass(frozen=True)
@@ -77,6 +82,10 @@ class EpisodeSpec:
     official: Mapping[str, Any] | None = field(default=None, hash=False)
     # Where a user's LIBERO-plus assets are (for variants that need them): a location, not an identity.
     assets: str | None = field(default=None, compare=False)
+    # The protocol the run follows (bench.protocols): recorded; what of it changes the outcome (render size, step
+    # limit) is in the fields above, so an episode run under another protocol with the same values is the same.
+    protocol: str = field(default=DEFAULT_PROTOCOL, compare=False)
+    seeding: str = "episode"  # SEEDINGS: where LIBERO's fixture placement draws from
 
     def _outcome_fields(self) -> dict[str, Any]:
         fields = {
@@ -92,7 +101,14 @@ class EpisodeSpec:
         }
         if self.official is not None:
             fields["official"] = self.official
+        if self.seeding != "episode":  # only then: the identities of episodes seeded as before stay
+            fields["seeding"] = self.seeding
         return fields
+
+    def fixture_stream(self) -> tuple[int, int] | None:
+        """(seed, episode) of the reference clients' per-task stream this episode's fixtures come from; None when
+        they come from its own seed."""
+        return (self.seed, self.init_state) if self.seeding == "task" else None
 
     @property
     def variant(self) -> str:
@@ -141,8 +157,8 @@ class RunSpec:
     tasks: Mapping[str, tuple[int, ...]] | None = field(default=None, hash=False)
     episodes: int = 5  # init states 0..episodes-1 of every task
     seed: int = 0
-    max_steps: int | None = None  # None: the suite's own limit per part
-    image_size: int = 224
+    max_steps: int | None = None  # None: the protocol's limit per part (the suite's own where it has none)
+    image_size: int | None = None  # rendered camera side; None: the protocol's render size
     # Perturbation choices (names composed in one episode), each run at every level with `variants` draws.
     perturbations: tuple[tuple[str, ...], ...] = ()
     levels: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -157,15 +173,22 @@ class RunSpec:
     # What the policy is built with besides the checkpoint (a policy behind a server: url, profile). Not in the
     # identity: the policy's own identity covers what of it changes an outcome (the profile), a URL is a location.
     policy_options: tuple[tuple[str, Any], ...] = field(default=(), compare=False)
+    protocol: str = DEFAULT_PROTOCOL  # bench.protocols: render size, step limits, wait steps of a reference client
+    seeding: str = "episode"  # SEEDINGS: fixtures from each episode's seed, or the reference clients' task stream
 
     def __post_init__(self) -> None:
+        if self.seeding not in SEEDINGS:
+            raise ValueError(f"seeding must be one of {', '.join(SEEDINGS)}, got '{self.seeding}'")
+        protocol = get_protocol(self.protocol)  # UnknownProtocolError (a ValueError) naming the valid ones
+        if self.image_size is None:
+            object.__setattr__(self, "image_size", protocol.render_size)
         if not 1 <= self.episodes <= MAX_EPISODES:
             raise ValueError(f"episodes must be in 1..{MAX_EPISODES}, got {self.episodes}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max steps must be at least 1, got {self.max_steps}")
         if self.seed < 0:
             raise ValueError(f"seed must be non-negative, got {self.seed}")  # SeedSequence entropy is unsigned
-        if self.image_size < 1:
+        if self.image_size is not None and self.image_size < 1:
             raise ValueError(f"image size must be at least 1, got {self.image_size}")
         if self.variants < 1:
             raise ValueError(f"variants must be at least 1, got {self.variants}")
@@ -181,20 +204,44 @@ class RunSpec:
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON-able identity of the run (no workers, output folder or executor: they change no outcome)."""
-        return {
-            "policy": self.policy,
-            "checkpoint": self.checkpoint,
-            "suite": self.suite,
-            "tasks": None if self.tasks is None else {p: list(ids) for p, ids in self.tasks.items()},
-            "episodes": self.episodes,
-            "seed": self.seed,
-            "max_steps": self.max_steps,
-            "image_size": self.image_size,
-            "perturbations": [list(c) for c in self.perturbations],
-            "levels": list(self.levels),
-            "variants": self.variants,
-            "grid": self.grid,
-        } | {k: v for k, v in self._official_options().items() if v is not None}
+        return (
+            {
+                "policy": self.policy,
+                "checkpoint": self.checkpoint,
+                "suite": self.suite,
+                "tasks": None if self.tasks is None else {p: list(ids) for p, ids in self.tasks.items()},
+                "episodes": self.episodes,
+                "seed": self.seed,
+                "max_steps": self.max_steps,
+                "image_size": self.image_size,
+                "perturbations": [list(c) for c in self.perturbations],
+                "levels": list(self.levels),
+                "variants": self.variants,
+                "grid": self.grid,
+            }
+            | {k: v for k, v in self._official_options().items() if v is not None}
+            | self._protocol_identity()
+        )
+
+    def _protocol_identity(self) -> dict[str, Any]:
+        """The protocol's name where it decides something the other fields do not say: the step limits (the render
+        size is `image_size`). Absent means LeRobot's limits, as before protocols existed, so a run folder made then
+        resumes with the same values given explicitly."""
+        seeding = {"seeding": self.seeding} if self.seeding != "episode" else {}
+        if self.max_steps is not None or self.protocol == LEGACY_PROTOCOL:
+            return seeding
+        return {"protocol": self.protocol} | seeding
+
+    def step_limit(self, suite: Suite, part: str) -> int:
+        """The step limit of an episode of `part`: the run's, else the protocol's for the LIBERO suite the part is
+        built on (`suite.base_part`, where a suite derives its parts from LIBERO's), else the suite's own."""
+        if self.max_steps is not None:
+            return self.max_steps
+        base_part = getattr(suite, "base_part", None)
+        base: str = base_part(part) if base_part is not None else part
+        limit = get_protocol(self.protocol).step_limit(base)
+        own: int = suite.max_steps(part)
+        return limit if limit is not None else own
 
     def _official_options(self) -> dict[str, Any]:
         categories = None if self.categories is None else list(self.categories)
@@ -253,7 +300,7 @@ class RunSpec:
     ) -> EpisodeSpec:
         """The episode of this run on `task` at `init_state` under `perturbation` (its step limit: the run's or
         the suite's own for the task's part)."""
-        max_steps = self.max_steps if self.max_steps is not None else suite.max_steps(task.suite)
+        assert self.image_size is not None  # resolved in __post_init__
         return EpisodeSpec(
             suite=task.suite,
             task_id=task.task_id,
@@ -262,10 +309,12 @@ class RunSpec:
             init_state=init_state,
             perturbation=perturbation,
             seed=self.seed,
-            max_steps=max_steps,
+            max_steps=self.step_limit(suite, task.suite),
             policy=policy,
             image_size=self.image_size,
             official=official,
+            protocol=self.protocol,
+            seeding=self.seeding,
         )
 
     def expand(self, suite: Suite, policy: PolicyIdentity) -> list[EpisodeSpec]:

@@ -76,8 +76,10 @@ class TlcbenchEnvConfig(EnvConfig):
     suite: str = "libero_spatial"  # a tlcbench suite (`tlcbench list suites`)
     tasks: str | None = None  # task ids, or a libero_plus_* suite's variant indices: "0,3,5-9" (default: all)
     seed: int = 0  # the run seed of `tlcbench run --seed`: env seeds and perturbation draws follow from it
-    max_steps: int | None = None  # the step limit (default: the suite's own)
-    image_size: int = 224  # the side of every camera's square image
+    max_steps: int | None = None  # the step limit (default: the protocol's for the suite)
+    image_size: int | None = None  # the side of every camera's square image (default: the protocol's)
+    protocol: str = "openpi"  # `tlcbench run --protocol`: openpi (LIBERO's published protocol) or lerobot
+    seeding: str = "episode"  # `tlcbench run --seeding`: episode, or task (the reference clients' fixture stream)
     cameras: str = "agentview,robot0_eye_in_hand"  # rendered as pixels.image and pixels.image2
     perturb: str = "none"  # graded perturbations: names or groups, `a,b` separately, `a+b` composed
     levels: str = "1-5"  # their levels: 1-5, 3 or 1,3,5
@@ -96,6 +98,14 @@ class TlcbenchEnvConfig(EnvConfig):
         unknown = [c for c in self.camera_names if c not in CAMERA_FEATURES]
         if unknown:
             raise ValueError(f"--env.cameras: unknown camera(s) {unknown}; valid: {', '.join(CAMERA_FEATURES)}")
+        from tlcbench.bench.protocols import UnknownProtocolError, get_protocol
+
+        try:
+            protocol = get_protocol(self.protocol)
+        except UnknownProtocolError as exc:
+            raise ValueError(f"--env.protocol: {exc}") from None
+        if self.image_size is None:
+            self.image_size = protocol.render_size
         if self.image_size < 16:
             raise ValueError(f"--env.image_size must be at least 16, got {self.image_size}")
         # LeRobot's own LIBERO features at this image size, less the cameras left out.
@@ -154,6 +164,8 @@ class TlcbenchEnvConfig(EnvConfig):
             perturbations=choices,
             levels=levels,
             variants=self.variants,
+            protocol=self.protocol,
+            seeding=self.seeding,
             **fields,
         )
         planned: dict[str, dict[int, list[EpisodeSpec]]] = {}

@@ -166,11 +166,11 @@ def expand_official(spec: RunSpec, suite: Any, policy: PolicyIdentity) -> list[E
     for part, v in sorted(select_variants(spec, suite).variants, key=lambda pv: _scene_order(suite, *pv)):
         group, name, level, params = suite.variant_perturbation(part, v.index, robot_init, prompt)
         base = suite.base_task(part, v.index)
-        max_steps = spec.max_steps if spec.max_steps is not None else suite.max_steps(part)
+        max_steps = spec.step_limit(suite, part)
         # The unperturbed episode `tlcbench run --suite <base suite> --episodes 1` runs: the variant's pair.
         unperturbed = EpisodeSpec(
             base.suite, base.task_id, base.name, base.instruction, 0, NO_PERTURBATION, spec.seed, max_steps, policy,
-            spec.image_size,
+            spec.image_size, protocol=spec.protocol, seeding=spec.seeding,
         )  # fmt: skip
         episodes.append(
             EpisodeSpec(
@@ -187,6 +187,8 @@ def expand_official(spec: RunSpec, suite: Any, policy: PolicyIdentity) -> list[E
                 official=suite.official_fields(part, v.index, robot_init, prompt)
                 | {"max_steps": max_steps, "base_variant": unperturbed.variant},
                 assets=spec.assets,
+                protocol=spec.protocol,
+                seeding=spec.seeding,
             )
         )
     return episodes
@@ -203,7 +205,7 @@ def expand_protocol(spec: RunSpec, suite: Any, policy: PolicyIdentity) -> list[E
         if spec.categories is not None and group not in spec.categories:
             continue
         base = suite.base_task(task.suite, task.task_id)
-        max_steps = spec.max_steps if spec.max_steps is not None else suite.max_steps(task.suite)
+        max_steps = spec.step_limit(suite, task.suite)
         # The base task's unperturbed episode at the same step limit (the base suite's part has another).
         paired = replace(spec, max_steps=max_steps)
         for init_state in range(spec.episodes):

@@ -86,6 +86,13 @@ def _base_record(spec: EpisodeSpec) -> dict[str, Any]:
         "wall_s": 0.0,
         "sim_s": 0.0,
         "policy_s": 0.0,
+        # The protocol the episode followed (bench.protocols) and the two values of it the env applied.
+        "protocol": {
+            "name": spec.protocol,
+            "image_size": spec.image_size,
+            "max_steps": spec.max_steps,
+            "seeding": spec.seeding,
+        },
     } | ({"official": dict(spec.official)} if spec.official is not None else {})
 
 
@@ -199,10 +206,10 @@ class EpisodeRun:
         self.env = _perturbed(self.base, self.spec, self.perturbation_seed, self.record)
         t0 = time.perf_counter()
         reference = self._reference()
-        obs, info = self.env.reset(
-            seed=self.spec.env_seed(),
-            options={"init_state": self.spec.init_state, "render": self.eager or render or reference is not None},
-        )
+        options = {"init_state": self.spec.init_state, "render": self.eager or render or reference is not None}
+        if (stream := self.spec.fixture_stream()) is not None:
+            options["fixture_stream"] = stream
+        obs, info = self.env.reset(seed=self.spec.env_seed(), options=options)
         self.sim_s += time.perf_counter() - t0
         if reference is not None and self.meter is not None:
             try:

@@ -6,9 +6,11 @@ by `--perturb` (`selectable = False`): their parameters come from the variant, n
 
 - `AgentviewPose`: the agentview pose LIBERO-plus computes for the variant's view (every LIBERO-plus scene has one:
   even an unperturbed view is rounded to 4 decimals);
-- `RobotInitPose`: the arm's `initstate_k` pose, `official` (as LIBERO-plus's evaluation leaves it: the init state
-  restores the recorded arm pose, only the controller's nullspace target keeps the new one) or `held` (the arm is
-  put in that pose after the init state and the controller re-synced, so the pose really holds);
+- `RobotInitPose`: the arm's `initstate_k` pose, `official` (as LIBERO-plus's own env leaves it: its reset builds
+  the arm's controller at that pose, the init state then restores the recorded arm pose without telling the
+  controller, whose goal orientation and nullspace target keep pulling the arm toward the new pose while it
+  settles) or `held` (the arm is put in that pose after the init state and the controller re-synced, so the pose
+  really holds);
 - `LiberoPlusNoise`: one of LIBERO-plus's five corruptions at one of its ten severities, on the agentview image
   after reset and every step, seeded per episode and step (LIBERO-plus's own is unseeded);
 - `FixedInstruction`: the instruction given to the policy (a language variant's rewrite, or LIBERO-plus's
@@ -76,11 +78,15 @@ class AgentviewPose(_FixedParameters, SceneEdit):
 
 
 class RobotInitPose(_FixedParameters, SceneEdit):
-    """The arm's LIBERO-plus init pose `joints`, in mode `official` (nullspace target only) or `held`."""
+    """The arm's LIBERO-plus init pose `joints`, in mode `official` (the controller starts there, the arm at the
+    init state's pose: LIBERO-plus's own env, bit for bit) or `held` (the arm starts there)."""
 
     group: ClassVar[str] = "robot"
     name: ClassVar[str] = "liberoplus_robot"
     description: ClassVar[str] = "LIBERO-plus's robot init pose of an official variant (official or held)"
+    # 2: `official` builds the controller's whole state at the pose, as LIBERO-plus's reset does (1 only moved the
+    # nullspace target there, after re-syncing at the recorded pose: the arm drifted far less than in LIBERO-plus).
+    version: ClassVar[int] = 2
 
     def apply(self, scene: Scene) -> dict[str, Any]:
         mode = self.params["mode"]
@@ -95,7 +101,7 @@ class RobotInitPose(_FixedParameters, SceneEdit):
             scene.forward()
             scene.resync_controller(target)
         else:
-            scene.set_rest_pose_target(target)
+            scene.start_controller_at(target)
         return {"mode": mode, "joints_after_init": [float(v) for v in scene.data.qpos[idx]]}
 
     def after_settle(self, scene: Any, measured: dict[str, Any]) -> None:

@@ -97,8 +97,10 @@ class Scene(Protocol):
     def resync_controller(self, joint_qpos: npt.NDArray[Any]) -> None:
         """Make the controller hold `joint_qpos` as its new rest pose (after editing the arm joints)."""
 
-    def set_rest_pose_target(self, joint_qpos: npt.NDArray[Any]) -> None:
-        """Give the controller's nullspace term a new rest pose without moving the arm (LIBERO-plus's robot init)."""
+    def start_controller_at(self, joint_qpos: npt.NDArray[Any]) -> None:
+        """Give the arm's controller the state a reset with the arm at `joint_qpos` gives it (its cached state, goal
+        and nullspace target), without moving the arm: LIBERO-plus's robot init, whose init state then moves the
+        arm back while the controller keeps that pose."""
 
     def cameras_see_geoms(self, geom_ids: list[int]) -> bool | None:
         """Whether a camera the episode renders sees any of these geoms now (None: nothing renders)."""

@@ -22,21 +22,14 @@ if [ -x "$ENV_DIR/bin/python" ] && [ "$(cat "$STAMP" 2>/dev/null)" = "${PINS[*]}
 fi
 # numpy 1.26.4 ships wheels up to Python 3.12: take the first 3.10-3.12 interpreter that really runs, the one
 # tlcbench's venv was made from first.
-ok() { "$1" -c 'import sys; sys.exit(0 if (3, 10) <= sys.version_info[:2] <= (3, 12) else 1)' >/dev/null 2>&1; }
-candidates=()
-[ -x .venv/bin/python ] && candidates+=("$(.venv/bin/python -c 'import sys; print(sys._base_executable)')")
-for name in python3.12 python3.11 python3.10; do
-  command -v "$name" >/dev/null 2>&1 && candidates+=("$(command -v "$name")")
-done
-if command -v pyenv >/dev/null 2>&1; then
-  for dir in $(ls -d "$(pyenv root)"/versions/3.1[0-2].* 2>/dev/null | sort -rV); do candidates+=("$dir/bin/python"); done
-fi
 python=""
-for candidate in "${candidates[@]}"; do
-  if ok "$candidate"; then python=$candidate; break; fi
-done
-if [ -z "$python" ]; then
-  echo "error: no Python 3.10-3.12 found for $ENV_DIR (numpy 1.26.4, which openpi-client needs, has no wheel for newer)" >&2
+ok() { "$1" -c 'import sys; sys.exit(0 if (3, 10) <= sys.version_info[:2] <= (3, 12) else 1)' >/dev/null 2>&1; }
+if [ -x .venv/bin/python ]; then
+  base=$(.venv/bin/python -c 'import sys; print(sys._base_executable)')
+  ok "$base" && python=$base
+fi
+if [ -z "$python" ] && ! python=$(scripts/find_python.sh 3.10 3.12); then
+  echo "error: $ENV_DIR needs Python 3.10-3.12 (numpy 1.26.4, which openpi-client needs, has no wheel for newer)" >&2
   exit 1
 fi
 [ -x "$UV" ] || { echo "error: $UV not found: run make setup first (or set UV)" >&2; exit 1; }

@@ -31,6 +31,8 @@ LONGEST_FIRST = (
     "test_faults.py",  # ~110: + memory exhausted twice, two runs on one folder; the hung worker's timeout 40 -> 15 s
     "test_durability.py",  # ~110: + preempted (SIGTERM then SIGKILL), a full disk (tmpfs), a damaged log salvaged
     "test_remote_vlaeval.py",  # ~85: vla-eval's own LeRobot bridge (~50), a LIBERO run of 2 episodes (22-24)
+    "test_liberoplus_own_env.py",  # ~110-160 under load (LIBERO-plus's own env beside tlcbench's)
+    "test_reference_stack.py",  # ~125-130 under load (the reference's process beside tlcbench's)
     "test_lerobot_parity.py",  # 81
     "test_cli.py",  # 61
     "test_lerobot_env.py",  # ~55: two lerobot-evals and LeRobot's plugin discovery beside two tlcbench runs (44)

@@ -25,6 +25,7 @@ __all__ = [
     "PerturbOption",
     "PolicyOption",
     "ProfileOption",
+    "ProtocolOption",
     "SeedOption",
     "SuiteOption",
     "TaskOption",
@@ -66,7 +67,15 @@ TaskOption = Annotated[int, typer.Option(help="Task id within the suite (its fir
 EpisodesOption = Annotated[int, typer.Option(help="Episodes per task (init states 0..N-1), 1..50.")]
 SeedOption = Annotated[int, typer.Option(help="Run seed; every episode's and perturbation's seeds derive from it.")]
 MaxStepsOption = Annotated[
-    int | None, typer.Option(help="Step limit per episode (default: the suite's own).", rich_help_panel="Execution")
+    int | None,
+    typer.Option(help="Step limit per episode (default: the protocol's for the suite).", rich_help_panel="Execution"),
+]
+ProtocolOption = Annotated[
+    str,
+    typer.Option(
+        help="The reference client whose conventions episodes follow (render size, step limits): openpi (LIBERO's "
+        "published protocol) or lerobot (lerobot-eval's). See the manual's Fidelity page.",
+    ),
 ]
 InitStateOption = Annotated[int, typer.Option(help="LIBERO init state.")]
 ImageSizeOption = Annotated[int, typer.Option(help="Rendered camera image side in pixels.")]

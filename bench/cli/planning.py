@@ -46,7 +46,7 @@ class RunRequest:
     seed: int = 0
     max_steps: int | None = None
     workers: int = 1
-    image_size: int = 224
+    image_size: int | None = None  # None: the protocol's render size (or the one the policy's profile needs)
     perturb: str = "none"
     levels: str = "1-5"
     variants: int = 1
@@ -54,6 +54,8 @@ class RunRequest:
     official: OfficialOptions = field(default_factory=OfficialOptions)
     url: str | None = None  # a policy behind a server: where it is
     profile: str | None = None  # ... and the observation profile it expects
+    protocol: str = "openpi"  # bench.protocols: the reference client whose conventions the episodes follow
+    seeding: str = "episode"  # LIBERO's fixture placement: each episode's own seed, or one stream per task
 
 
 @dataclass
@@ -139,8 +141,18 @@ def plan_run(request: RunRequest, out: Path, *, new_folder: bool = False) -> Run
 
     r = request
     check_ranges(r.episodes, r.max_steps, r.workers, r.seed)
-    if r.image_size < 16:
+    if r.image_size is not None and r.image_size < 16:
         fail(f"--image-size must be at least 16, got {r.image_size}")
+    from tlcbench.bench.protocols import UnknownProtocolError, get_protocol
+
+    try:
+        get_protocol(r.protocol)
+    except UnknownProtocolError as exc:
+        fail(f"--protocol: {exc}")
+    from tlcbench.bench.episodes import SEEDINGS
+
+    if r.seeding not in SEEDINGS:
+        fail(f"--seeding must be one of {', '.join(SEEDINGS)}, got '{r.seeding}'")
     task_ids = parse_task_ids(r.tasks) if r.tasks is not None else None
     choices, level_set = _plan_perturbations(r.perturb, r.levels, r.variants, r.grid)
     if new_folder and out.exists():
@@ -152,6 +164,8 @@ def plan_run(request: RunRequest, out: Path, *, new_folder: bool = False) -> Run
         suite = SUITES.get(r.suite)
     except (UnknownNameError, PluginLoadError, OSError) as exc:
         fail(str(exc))
+    if r.seeding != "episode" and not getattr(suite, "fixture_streams", False):
+        fail(f"--seeding {r.seeding}: suite '{r.suite}' has no reference fixture stream (LIBERO's suites have)")
     policy_options = _policy_options(r.policy, r.url, r.profile)
     official_fields = _check_official(suite, r.official, r.perturb, r.grid)
     try:
@@ -169,6 +183,8 @@ def plan_run(request: RunRequest, out: Path, *, new_folder: bool = False) -> Run
             variants=r.variants,
             grid=r.grid,
             policy_options=policy_options,
+            protocol=r.protocol,
+            seeding=r.seeding,
             **official_fields,
         )
         selected = spec.selected_tasks(suite)
@@ -178,6 +194,7 @@ def plan_run(request: RunRequest, out: Path, *, new_folder: bool = False) -> Run
     except ValueError as exc:
         fail(str(exc))
     policy = build_policy_or_fail(r.policy, r.checkpoint, **dict(policy_options))
+    spec = _render_size_for(policy, spec, given=r.image_size)
     try:
         for task in selected:
             policy.check_task(task)
@@ -189,11 +206,29 @@ def plan_run(request: RunRequest, out: Path, *, new_folder: bool = False) -> Run
             f"tasks of {task.suite} it supports: {', '.join(map(str, supported)) or 'none'}"
         )
     trained = getattr(policy, "image_shape", None)  # (C, H, W) of a checkpoint's camera inputs
-    if trained is not None and tuple(trained[1:]) != (r.image_size, r.image_size):
-        size = f"the cameras render {r.image_size}x{r.image_size} (--image-size)"
+    if trained is not None and tuple(trained[1:]) != (spec.image_size, spec.image_size):
+        size = f"the cameras render {spec.image_size}x{spec.image_size} (--image-size)"
         mismatch = f"note: {r.policy} was trained on {trained[2]}x{trained[1]} images; {size}"
         note = f"{note}\n{mismatch}" if note else mismatch
     return RunPlan(spec, suite, policy, spec.expand(suite, policy.identity), out, note)
+
+
+def _render_size_for(policy: Policy, spec: RunSpec, given: int | None) -> RunSpec:
+    """The spec at the render size the policy's profile needs (openpi's LIBERO client renders 256 and resizes),
+    refused in one line when --image-size asked for another."""
+    from dataclasses import replace
+
+    needed = getattr(policy, "render_size", None)
+    if needed is None or needed == spec.image_size:
+        return spec
+    if given is not None:
+        policy.close()
+        fail(
+            f"--image-size {given}: policy '{spec.policy}' is evaluated on frames rendered at {needed}x{needed}, "
+            f"as its profile's reference client renders them; leave out --image-size, give {needed}, or add "
+            "render_size=none to the --profile"
+        )
+    return replace(spec, image_size=needed)
 
 
 def _check_official(suite: Any, options: OfficialOptions, perturb: str, grid: str | None) -> dict[str, Any]:

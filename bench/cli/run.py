@@ -19,6 +19,7 @@ from tlcbench.bench.cli.options import (
     PerturbOption,
     PolicyOption,
     ProfileOption,
+    ProtocolOption,
     SeedOption,
     TasksOption,
     UrlOption,
@@ -91,6 +92,7 @@ def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
 
     from tlcbench.bench.cli.execution import make_executor
     from tlcbench.bench.driver import STORAGE_FULL_EXIT, DriveOutcome, build_manifest, drive, resume_command
+    from tlcbench.bench.protocols import legacy_hint
     from tlcbench.bench.store import EPISODES_FILE, ResultStore, SpecMismatchError, StorageFullError
     from tlcbench.policies.base import ServerInfo
 
@@ -106,7 +108,8 @@ def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
         raise typer.Exit(STORAGE_FULL_EXIT) from None
     except (SpecMismatchError, ValueError, RuntimeError, OSError) as exc:  # another run's, in use, or damaged
         plan.policy.close()
-        fail(str(exc))
+        hint = legacy_hint(exc.differences) if isinstance(exc, SpecMismatchError) else None
+        fail(f"{exc}{f'; {hint}' if hint else ''}")
     outcome = DriveOutcome()
     with store:
         todo = [e for e in plan.episodes if e.key not in done]
@@ -194,8 +197,20 @@ def run(
     seed: SeedOption = 0,
     max_steps: MaxStepsOption = None,
     image_size: Annotated[
-        int, typer.Option(help="Rendered camera image side in pixels: the size the policy was trained on.")
-    ] = 224,
+        int | None,
+        typer.Option(
+            help="Rendered camera image side in pixels (default: the protocol's, 256 for openpi; a policy whose "
+            "profile needs a render size gets it)."
+        ),
+    ] = None,
+    protocol: ProtocolOption = "openpi",
+    seeding: Annotated[
+        str,
+        typer.Option(
+            help="LIBERO's fixture placement: episode (from each episode's own seed) or task (as openpi's client: "
+            "one stream per task seeded with --seed, init states drawing in order; --seed 7 is openpi's).",
+        ),
+    ] = "episode",
     workers: Annotated[
         int,
         typer.Option(
@@ -288,8 +303,8 @@ def run(
     robot_init: Annotated[
         str | None,
         typer.Option(
-            help="libero_plus_* suites: official (as LIBERO-plus's eval: only the controller keeps the pose) or "
-            "held (the pose really holds); default: official.",
+            help="libero_plus_* suites: official (as LIBERO-plus's own env: the recorded pose, the controller "
+            "started at the variant's pose pulls toward it) or held (the pose really holds); default: official.",
             rich_help_panel="Benchmark suites (LIBERO-plus, LIBERO-PRO)",
         ),
     ] = None,
@@ -340,7 +355,7 @@ def run(
     request = RunRequest(
         policy, checkpoint, suite, tasks, episodes, seed, max_steps, workers,
         image_size=image_size, perturb=perturb, levels=levels, variants=variants, grid=grid, official=official,
-        url=url, profile=profile,
+        url=url, profile=profile, protocol=protocol, seeding=seeding,
     )  # fmt: skip
     plan = plan_run(request, out)
     if envs_per_worker > 1 and not getattr(plan.policy, "batches", False):

@@ -7,12 +7,14 @@ rendering while the frames nobody looks at cost nothing.
 
 Episodes of one task reuse the compiled scene (a soft reset, ~0.2 s with its first frame, instead of a 2-3 s
 recompile that also keeps ~16 MB more memory each time): the model parameters saved after the last compile are
-written back and edited textures restored first, so an episode starts exactly as it would after a hard reset
-(tests/bench/test_soft_reset.py). LIBERO's own tasks, init states and envs come from `libero_tasks`.
+written back and edited textures restored first, and the data reset is followed by the forwards a hard reset runs
+(the solver's warm start), so an episode is exactly the one a hard reset would give (tests/bench/test_soft_reset.py).
+LIBERO's own tasks, init states and envs come from `libero_tasks`.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -20,6 +22,8 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
+from tlcbench.bench.protocols import DEFAULT_PROTOCOL, PROTOCOLS
+from tlcbench.bench.suites.fixture_stream import enter_stream, sampler_copies
 from tlcbench.bench.suites.libero_state import privileged_state
 from tlcbench.bench.suites.libero_tasks import control_env, init_states, suite_tasks
 from tlcbench.bench.suites.model_snapshot import ModelSnapshot, TextureJournal
@@ -37,8 +41,8 @@ __all__ = [
     "suite_tasks",
 ]
 
-# LeRobot's step limits (lerobot.envs.libero.TASK_SUITE_MAX_STEPS).
-MAX_STEPS = {"libero_spatial": 280, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
+# The step limits of LIBERO's published protocol (openpi's, OpenVLA-OFT's and LIBERO-plus's clients): a suite's own.
+MAX_STEPS = dict(PROTOCOLS[DEFAULT_PROTOCOL].max_steps)
 # robosuite camera -> LeRobot's key under observation["pixels"].
 CAMERA_KEYS = {"agentview": "image", "robot0_eye_in_hand": "image2"}
 NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
@@ -54,6 +58,7 @@ class LiberoSuite:
     parts: tuple[str, ...]
     description: str
     cameras: ClassVar[tuple[str, ...]] = tuple(CAMERA_KEYS)  # every camera an env of the suite can render
+    fixture_streams: ClassVar[bool] = True  # its envs take reset(options={"fixture_stream": ...})
 
     def tasks(self, part: str) -> tuple[TaskInfo, ...]:
         return suite_tasks(part)
@@ -77,6 +82,21 @@ LiberoPaper = LiberoSuite(
     ("libero_object", "libero_spatial", "libero_goal", "libero_10"),
     "the paper's four suites: object, spatial, goal, libero_10",
 )
+
+
+def _reset_data_as_compiled(sim: Any, forwards: int) -> None:
+    """robosuite's `sim.reset()` for a soft reset: MuJoCo's data reset, then the `mj_forward`s a hard reset runs on
+    its new data before the robot and objects are placed (robosuite's `_initialize_sim`, then the offscreen render
+    context's constructor when the env renders).
+
+    MuJoCo's constraint solver starts every forward from the last one's accelerations (`qacc_warmstart`), which the
+    data reset zeroes: without the same forwards, every later solve of a soft-reset episode starts from another
+    guess and lands ~1e-12 away from the hard reset's, and the episodes drift apart from there."""
+    import mujoco
+
+    mujoco.mj_resetData(sim.model._model, sim.data._data)
+    for _ in range(forwards):
+        mujoco.mj_forward(sim.model._model, sim.data._data)
 
 
 class SimulationUnstableError(RuntimeError):
@@ -177,11 +197,14 @@ class LiberoTaskEnv(gym.Env):
         self._rebuild_next = rebuild
         if not (hard or fresh):
             self._undo_scene_edits()
-        if seed is not None:
+        stream = options.get("fixture_stream")  # (seed, episode): the reference clients' one stream per task
+        if stream is not None:
+            enter_stream(self._env.env, int(stream[0]), int(stream[1]))
+        elif seed is not None:
             # LIBERO re-places fixtures from the GLOBAL np.random on every reset; init states don't store them.
             np.random.seed(seed % 2**32)
         self._render_next = False
-        self._reset_inner(hard)
+        self._reset_inner(hard, copies=None if stream is None else sampler_copies(int(stream[1])))
         if hard or fresh:
             self._adopt_new_model()
         # The gripper integrates its commands into `current_action`, which a soft reset keeps (a hard reset builds a
@@ -274,7 +297,12 @@ class LiberoTaskEnv(gym.Env):
         return self.sim.data._data
 
     def forward(self) -> None:
+        # MuJoCo's constraint solver starts each forward from the last one's accelerations (`qacc_warmstart`): an
+        # edit's extra forward would leave the next step another guess, and a camera or light edit would move the
+        # physics by ~1e-15. The forward recomputes what the edit changed; the warm start stays the episode's.
+        warm_start = np.array(self.data.qacc_warmstart)
         self.sim.forward()
+        self.data.qacc_warmstart[:] = warm_start
 
     def pixel_keys(self, cameras: Iterable[str]) -> list[str]:
         """The keys under `pixels` of these cameras' images (agentview: image, robot0_eye_in_hand: image2)."""
@@ -323,8 +351,33 @@ class LiberoTaskEnv(gym.Env):
         # Without this the OSC nullspace term pulls the joints back to the old rest pose.
         robot.controller.update_initial_joints(np.asarray(joint_qpos, dtype=float))
 
-    def set_rest_pose_target(self, joint_qpos: np.ndarray) -> None:
-        self._env.env.robots[0].controller.update_initial_joints(np.asarray(joint_qpos, dtype=float))
+    def start_controller_at(self, joint_qpos: np.ndarray) -> None:
+        """Give the arm's controller the state robosuite's reset gives it when the robot's `init_qpos` is `joint_qpos`
+        (LIBERO-plus's robot classes), while the arm stays where the init state put it.
+
+        robosuite's reset resets the data (model defaults, zero velocities), puts the arm at `init_qpos` and builds
+        the OSC controller there: its cached kinematics and dynamics, its goal and its nullspace target all belong
+        to that pose, and its update flag is clear. The init state then moves the arm without telling the
+        controller, so the first step's goal and torques come from that pose, and with zero-rotation actions the
+        goal orientation and the nullspace target keep it. Here the same data are recreated, the controller is
+        updated from them, and the simulator state is put back.
+        """
+        controller = self._env.env.robots[0].controller
+        data, model = self.data, self.model
+        qpos, qvel = np.array(data.qpos), np.array(data.qvel)
+        data.qpos[:] = model.qpos0
+        data.qvel[:] = 0.0
+        data.qpos[self.robot_joint_qpos_indexes()] = np.asarray(joint_qpos, dtype=float)
+        controller.update(force=True)  # forward, then the cached state at that pose
+        controller.initial_joint = np.array(controller.joint_pos)
+        controller.initial_ee_pos = np.array(controller.ee_pos)
+        controller.initial_ee_ori_mat = np.array(controller.ee_ori_mat)
+        controller.reset_goal()
+        data.qpos[:] = qpos
+        data.qvel[:] = qvel
+        self.sim.forward()
+        # As after robosuite's reset: the first step's goal and first torques use the cached state, not the arm's.
+        controller.new_update = False
 
     def cameras_see_geoms(self, geom_ids: list[int]) -> bool | None:
         """A segmentation render of each camera the episode renders (the flags are restored after it): whether one
@@ -404,7 +457,9 @@ class LiberoTaskEnv(gym.Env):
         self._pristine.restore(self.model)
         self._textures.undo(self.model, self.upload_texture)
 
-    def _reset_inner(self, hard: bool, attempts: int = 10) -> None:
+    def _reset_inner(self, hard: bool, attempts: int = 10, copies: int | None = None) -> None:
+        """robosuite's reset, hard or soft; `copies`: run the articulated samplers that many times over, as the
+        reference's reset of a task's later episode does (`fixture_stream`), else once."""
         # ControlEnv.reset retries inside `finally: continue`, which swallows every exception (Ctrl-C included)
         # and loops forever: call robosuite's reset ourselves and retry only a failed object placement.
         from robosuite.utils.errors import RandomizationError
@@ -413,18 +468,29 @@ class LiberoTaskEnv(gym.Env):
         inner.hard_reset = hard  # robosuite reads it on every reset: False keeps the compiled model and renderer
         if hard:
             self._make_gl_current()  # the renderer being replaced is freed in whichever GL context is current
+        else:
+            # A hard reset forwards its new data once, and once more when it builds the offscreen render context.
+            forwards = 1 + int(bool(inner.has_offscreen_renderer))
+            inner.sim.reset = functools.partial(_reset_data_as_compiled, inner.sim, forwards)
+        samplers = list(inner.object_property_initializers)  # one compiled model's
         for attempt in range(attempts):
+            # LIBERO appends its drawer/stove state samplers on every model load and never drops the old ones,
+            # so each hard reset drew more random numbers than the last: the same seed gave a different scene
+            # depending on how many episodes the env had run. A load adds one model's list: start it empty (or,
+            # for a reference stream, with the copies before it).
             if hard:
-                # LIBERO appends its drawer/stove state samplers on every model load and never drops the old ones,
-                # so each hard reset drew more random numbers than the last: the same seed gave a different scene
-                # depending on how many episodes the env had run. The load rebuilds the list; start it empty.
-                inner.object_property_initializers.clear()
+                inner.object_property_initializers[:] = samplers * ((copies or 1) - 1)
+            elif copies is not None:
+                inner.object_property_initializers[:] = samplers * copies
             try:
                 inner.reset()
                 return
             except RandomizationError:
                 if attempt == attempts - 1:
                     raise
+            finally:
+                kept = inner.object_property_initializers[-len(samplers) :] if samplers else []
+                inner.object_property_initializers[:] = kept
 
     def _load_init_states(self) -> np.ndarray:
         assert self._init_states is not None

@@ -97,6 +97,7 @@ class LiberoPlusSuite:
     parts: tuple[str, ...]
     description: str
     cameras: ClassVar[tuple[str, ...]] = tuple(CAMERA_KEYS)
+    fixture_streams: ClassVar[bool] = True  # its envs take reset(options={"fixture_stream": ...})
     official: ClassVar[bool] = True  # its tasks are official variants with fixed perturbations
 
     @staticmethod

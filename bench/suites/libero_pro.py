@@ -170,6 +170,7 @@ class LiberoProSuite:
     parts: tuple[str, ...]
     description: str
     cameras: ClassVar[tuple[str, ...]] = tuple(CAMERA_KEYS)
+    fixture_streams: ClassVar[bool] = True  # its envs take reset(options={"fixture_stream": ...})
     benchmark: ClassVar[str] = BENCHMARK
     prompts: ClassVar[tuple[str, ...]] = PROMPTS
     categories: ClassVar[tuple[str, ...]] = CATEGORIES

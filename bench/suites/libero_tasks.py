@@ -2,7 +2,8 @@
 
 `suite_tasks` parses a suite's BDDL files without building a simulator; `control_env` builds LIBERO's `ControlEnv`
 of a task (what `LiberoTaskEnv` wraps, and what `tlcbench perf` steps bare); `init_states` loads its 50 fixed init
-states. robosuite's import-time chatter is kept off the console here, once.
+states. robosuite's import-time chatter is kept off the console here, once, and its Panda is given robosuite
+1.4.1's link 7 collision geom (`robosuite_compat`) before a scene is built.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from tlcbench.bench.suites import robosuite_compat
 from tlcbench.policies.base import TaskInfo
 
 __all__ = ["bddl_path", "bddl_task", "control_env", "init_states", "quiet_imports", "suite_tasks"]
@@ -96,6 +98,8 @@ def control_env(
     from libero.libero import get_libero_path
     from libero.libero.envs.env_wrapper import ControlEnv
 
+    # robosuite 1.4.1's Panda (the published numbers' robot), not 1.4.0's: one more collision geom on link 7.
+    robosuite_compat.apply()
     if bddl_file is None:
         bddl_file = bddl_path(_libero_benchmark(suite).get_task(task_id), get_libero_path("bddl_files"))
     scene: dict[str, Any] = {}

@@ -9,8 +9,10 @@ and builds one Gymnasium env per task inside the worker that uses it. The env is
     obs, info = env.reset(seed=0, options={"init_state": 0})
 
 A suite may add, and the harness then uses: `official = True` with `official_fields`, `variants`,
-`variant_perturbation`, `base_task` (a suite of official variants, see `libero_plus`), `scene_key` (episodes with
-equal keys share a compiled scene) and `cameras` (every camera its envs can render).
+`variant_perturbation`, `base_task` (a suite of official variants, see `libero_plus`), `base_part` (the LIBERO suite
+a part is built on, whose step limits a protocol then gives: `bench.protocols`), `scene_key` (episodes with
+equal keys share a compiled scene), `cameras` (every camera its envs can render) and `fixture_streams` (its envs
+replay the reference clients' per-task fixture stream: `--seeding task`).
 """
 
 from __future__ import annotations

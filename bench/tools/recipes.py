@@ -122,13 +122,14 @@ class EvalSpec:
 
     episodes: int  # per task (Table 2) and per perturbation and level (grid)
     max_steps: int | None  # None: each suite's own step limit
-    image_size: int | None  # rendered camera side; None: `tlcbench run`'s default (224)
+    image_size: int | None  # rendered camera side; None: the protocol's
     workers: int
     seed: int
     table2_suites: tuple[str, ...]
     table2_tasks: str | None  # None: all tasks
     table3: Table3Spec | None
     official: OfficialSpec | None = None
+    protocol: str | None = None  # bench.protocols: the protocol its numbers used; None: `tlcbench run`'s default
 
 
 @dataclass(frozen=True)
@@ -321,6 +322,15 @@ def _read_official(table: _Table) -> OfficialSpec:
     return spec
 
 
+def _protocol(table: _Table) -> str | None:
+    from tlcbench.bench.protocols import PROTOCOLS
+
+    name: str | None = table.get("protocol", str, None)
+    if name is not None and name not in PROTOCOLS:
+        raise table.error("protocol", f"unknown protocol '{name}'; valid: {', '.join(PROTOCOLS)}")
+    return name
+
+
 def _read_eval(table: _Table) -> EvalSpec:
     table3 = _read_table3(table.table("table3")) if "table3" in table.data else None
     official = _read_official(table.table("official")) if "official" in table.data else None
@@ -329,6 +339,7 @@ def _read_eval(table: _Table) -> EvalSpec:
         episodes=table.get("episodes", int, minimum=1),
         max_steps=table.get("max_steps", int, None, minimum=1),
         image_size=table.get("image_size", int, None, minimum=16),
+        protocol=_protocol(table),
         workers=table.get("workers", int, 1, minimum=1),
         seed=table.get("seed", int, 0, minimum=0),
         table2_suites=tuple(table.get("table2_suites", list)),

@@ -177,6 +177,7 @@ def _eval_command(
         "seed": evaluation.seed,
         "max-steps": evaluation.max_steps,
         "image-size": evaluation.image_size,
+        "protocol": evaluation.protocol,
         "workers": evaluation.workers,
         **extra,
         "out": out,

@@ -127,6 +127,7 @@ class OpenPIPolicy(RemoteEpisodes):
         native = chosen is None and EPISODE_EXTENSION in extensions
         self.profile: ObservationProfile = chosen or PROFILES[NATIVE_PROFILE if native else DEFAULT_PROFILE]
         self.native = self.profile.name == NATIVE_PROFILE
+        self.render_size = self.profile.render_size  # the planner renders at it (or refuses another --image-size)
         if self.native:
             self.cameras = self._served_cameras(metadata, first)
         else:

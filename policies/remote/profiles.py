@@ -74,12 +74,18 @@ class ObservationProfile:
     # -- Fields added later: `to_dict` leaves them out at their defaults, so existing identities (keys) stay --
     wire: str = "openpi"  # the wire the profile is written for; a policy of another wire refuses it
     state_antipodal: bool = False  # axis-angle of the quaternion taken with w >= 0 (vla-eval's LIBERO default)
+    # The side the simulator must render at, as the profile's reference client renders (openpi's LIBERO example:
+    # 256, then resized to 224); None: any. A requirement on the env, never in `to_dict`: the episode's image size
+    # is in its identity already.
+    render_size: int | None = None
 
     def __post_init__(self) -> None:
         if self.replan_steps < 1:
             raise ValueError(f"profile {self.name}: replan_steps must be at least 1, got {self.replan_steps}")
         if self.image_size is not None and self.image_size < 1:
             raise ValueError(f"profile {self.name}: image_size must be at least 1 or none, got {self.image_size}")
+        if self.render_size is not None and self.render_size < 16:
+            raise ValueError(f"profile {self.name}: render_size must be at least 16 or none, got {self.render_size}")
         unknown = [camera for _, camera in self.cameras if camera not in PIXEL_KEYS]
         if unknown:
             raise ValueError(f"profile {self.name}: unknown camera(s) {', '.join(unknown)}; LIBERO has {PIXEL_KEYS}")
@@ -91,6 +97,7 @@ class ObservationProfile:
         for name, default in LATER_FIELDS.items():
             if settings[name] == default:
                 del settings[name]
+        del settings["render_size"]
         return settings
 
     def label(self) -> str:
@@ -109,6 +116,7 @@ class ObservationProfile:
 OPENPI_LIBERO = ObservationProfile(
     name="openpi_libero",
     cameras=(("observation/image", "agentview"), ("observation/wrist_image", "robot0_eye_in_hand")),
+    render_size=256,  # examples/libero/main.py's LIBERO_ENV_RESOLUTION
 )
 # vla-eval's LIBERO benchmark (its `LIBEROBenchmark.make_obs`): cameras under "images", flipped and padded-resized
 # to 256, the state as "states" with its antipodal axis-angle, one action per observation (the server keeps the
@@ -144,13 +152,13 @@ def _format(value: Any) -> str:
 
 def _parse_value(field: str, text: str, current: Any) -> Any:
     """`text` as the type of `field` (taken from the named profile's value, or str for optional keys)."""
-    if text.lower() == "none" and field in ("state_key", "image_size"):
+    if text.lower() == "none" and field in ("state_key", "image_size", "render_size"):
         return None
     if isinstance(current, bool):
         if text.lower() not in ("true", "false"):
             raise ValueError(f"profile field {field} takes true or false, got '{text}'")
         return text.lower() == "true"
-    if isinstance(current, int) or field == "image_size":
+    if isinstance(current, int) or field in ("image_size", "render_size"):
         try:
             return int(text)
         except ValueError:

@@ -15,6 +15,16 @@ import pytest
 TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
 ENV = {**os.environ, "MUJOCO_GL": "egl"}
 PLUGINS = Path(__file__).parents[1] / "plugins"
+ROOT = Path(__file__).parents[2]
+
+
+def built_environment(script: str, env_dir: str, timeout: float = 900) -> Path:
+    """The interpreter of another project's environment (`scripts/<script>` builds `<env_dir>` from the package
+    registry once, as `make setup` does, and reuses it offline after)."""
+    env = {**os.environ, "UV": str(Path(sys.executable).with_name("uv"))}
+    done = subprocess.run([ROOT / "scripts" / script], env=env, capture_output=True, text=True, timeout=timeout)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return ROOT / env_dir / "bin" / "python"
 
 
 def run_tlcbench(

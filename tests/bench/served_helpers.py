@@ -47,9 +47,10 @@ class ActionSpy:
 
 
 def noted_episodes(
-    policy: Any, k: int = 1, episodes: int = 2, steps: int = 10, image_size: int = 224
+    policy: Any, k: int = 1, episodes: int = 2, steps: int = 10, image_size: int | None = None
 ) -> tuple[list[dict], dict[tuple, list[np.ndarray]]]:
-    """Episodes of one LIBERO task (one env per slot); 10 steps are two plans of the tiny policy."""
+    """Episodes of one LIBERO task (one env per slot); 10 steps are two plans of the tiny policy. `image_size`: the
+    rendered side (default: the protocol's, as `tlcbench run` renders without --image-size)."""
     spy = ActionSpy(policy)
     suite = SUITES.get("libero_object")
     spec = RunSpec(policy=policy.identity.name, checkpoint=None, suite="libero_object", tasks={"libero_object": (0,)},

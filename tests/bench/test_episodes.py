@@ -131,7 +131,7 @@ def test_expand_order_is_part_then_task_as_selected_then_init_state(suite) -> No
     assert len({e.key for e in episodes}) == len(episodes)
     tasks = suite.tasks(OBJECT)
     assert episodes[0].task_name == tasks[3].name and episodes[0].instruction == tasks[3].instruction
-    assert {e.max_steps for e in episodes} == {280}  # LeRobot's limit unless overridden
+    assert {e.max_steps for e in episodes} == {280}  # the protocol's limit (openpi's) unless overridden
     assert {e.max_steps for e in run_spec(max_steps=7).expand(suite, ZERO)} == {7}
 
 
@@ -148,7 +148,7 @@ def test_run_spec_dict_is_the_json_identity_without_execution_details() -> None:
     assert json.loads(json.dumps(as_dict)) == as_dict
     assert set(as_dict) == {
         "policy", "checkpoint", "suite", "tasks", "episodes", "seed", "max_steps", "image_size",
-        "perturbations", "levels", "variants", "grid",
+        "perturbations", "levels", "variants", "grid", "protocol",
     }  # fmt: skip
     assert as_dict["tasks"] == {OBJECT: [3, 1]}
     assert run_spec(tasks={OBJECT: [3, 1]}) == spec  # lists and tuples make the same spec

@@ -72,9 +72,9 @@ def test_camera_variant_moves_the_agentview_only(base_env) -> None:
     assert info["reset"] == "soft"  # variants of one base task share the compiled scene
 
 
-def test_robot_init_official_drifts_back_held_holds(base_env) -> None:
+def test_robot_init_official_pulls_toward_the_pose_held_holds(base_env) -> None:
     index = _first("robot", where=lambda v: v.params["initstate"] > 400)  # 0.5 rad away from the rest pose
-    distances = {}
+    distances, starts = {}, {}
     for mode in ("official", "held"):
         episode = _episode(index, robot_init=mode)
         assert episode.official["robot_init"] == mode
@@ -82,10 +82,15 @@ def test_robot_init_official_drifts_back_held_holds(base_env) -> None:
         target = np.asarray(params[1]["joints"])
         q = base_env.data.qpos[base_env.robot_joint_qpos_indexes()]
         distances[mode] = float(np.linalg.norm(q - target))
-        assert info["perturbation_measured"]["distance_to_pose_rad"] == pytest.approx(distances[mode])
-    # Official: the init state put the recorded arm pose back, 0.5 rad from the variant's pose.
-    assert distances["official"] > 0.3
-    assert distances["held"] < 0.05
+        measured = info["perturbation_measured"]
+        assert measured["distance_to_pose_rad"] == pytest.approx(distances[mode])
+        starts[mode] = float(np.linalg.norm(np.asarray(measured["joints_after_init"]) - target))
+    # Official (LIBERO-plus's own env): the init state put the recorded arm pose back, 0.5 rad from the variant's
+    # pose, but the controller was built at that pose: settling pulls the arm a good part of the way toward it.
+    assert starts["official"] == pytest.approx(0.5, abs=0.05)
+    covered = 1 - distances["official"] / starts["official"]
+    assert 0.15 < covered < 0.7, covered  # measured: 0.56
+    assert starts["held"] < 1e-9 and distances["held"] < 0.05
 
 
 def test_noise_variant_corrupts_the_agentview_seeded_per_episode(base_env) -> None:

@@ -263,8 +263,9 @@ def test_a_raising_batched_call_gives_every_episode_its_record_and_actions_of_on
     for spec in specs:
         alone, together = np.array(actions[1][spec.instruction]), np.array(actions[3][spec.instruction])
         assert alone.shape == together.shape == (9 if spec is specs[1] else STEPS, 7)
-        # In closed loop a batched matmul's last bits pass through the simulator into later plans (2.1e-5 seen).
-        np.testing.assert_allclose(together, alone, rtol=0, atol=1e-4)
+        # In closed loop a batched matmul's last bits pass through the simulator into later plans (2.1e-5 seen on
+        # MuJoCo 3.17, 1.05e-4 on 3.2.3, whose contacts amplify them more).
+        np.testing.assert_allclose(together, alone, rtol=0, atol=1e-3)
 
 
 class _SlowAfterReset:

@@ -3,10 +3,10 @@ in their own environment (.venv-openpi, built by scripts/openpi_env.sh: they pin
 deterministic policy (openpi_test_server.py) on loopback.
 
 What a user relies on: our codec is openpi's byte for byte, our images are its `resize_with_pad`'s, a LIBERO run
-through `tlcbench run` sends one request per executed chunk with 224x224 uint8 frames rotated as the profile says,
-records say which server and model were evaluated and how long each episode waited, a resume is refused when
-another model is behind the URL, a server's traceback becomes an error record, and a server that is not up is one
-line with nothing written.
+through `tlcbench run` sends one request per executed chunk with frames rendered at 256 and resized to 224 as
+openpi's LIBERO example does (with no option given; another --image-size is refused), records say which server and
+model were evaluated and how long each episode waited, a resume is refused when another model is behind the URL, a
+server's traceback becomes an error record, and a server that is not up is one line with nothing written.
 """
 
 from __future__ import annotations
@@ -15,10 +15,8 @@ import contextlib
 import hashlib
 import http.client
 import json
-import os
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -26,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_helpers import ENV, error_line, run_tlcbench, stored_records
+from cli_helpers import ENV, built_environment, error_line, run_tlcbench, stored_records
 
 from tlcbench.policies.base import TaskInfo
 from tlcbench.policies.libero_contract import synthetic_observation
@@ -43,11 +41,8 @@ TASK = TaskInfo("libero_object", 0, "task", "pick up the alphabet soup and place
 
 @pytest.fixture(scope="module")
 def openpi_python() -> Path:
-    """.venv-openpi's interpreter; the script builds the environment once (PyPI) and reuses it offline after."""
-    env = {**os.environ, "UV": str(Path(sys.executable).with_name("uv"))}
-    done = subprocess.run([ROOT / "scripts" / "openpi_env.sh"], env=env, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stdout + done.stderr
-    return ROOT / ".venv-openpi" / "bin" / "python"
+    """.venv-openpi's interpreter (openpi's own server and client)."""
+    return built_environment("openpi_env.sh", ".venv-openpi")
 
 
 @dataclass
@@ -203,7 +198,7 @@ def test_a_libero_run_through_the_real_server(server: OpenPIServer, openpi_pytho
     server.answer(mode="ok")
     server.log.unlink(missing_ok=True)
     out = tmp_path / "run"
-    command = [*RUN, "--url", server.url, "--episodes", "2", "--workers", "2", "--image-size", "256"]
+    command = [*RUN, "--url", server.url, "--episodes", "2", "--workers", "2"]  # rendered at 256: the protocol's
     command += ["--out", str(out)]
     env = {**ENV, "TLCBENCH_POLICY_API_KEY": API_KEY}
     done = run_tlcbench(*command, env=env, timeout=300)
@@ -246,8 +241,17 @@ def test_a_libero_run_through_the_real_server(server: OpenPIServer, openpi_pytho
     assert stored_records(out) == records
 
 
+EXAMPLE_IMAGES = """
+import sys, numpy as np
+from openpi_client import image_tools
+frames = dict(np.load(sys.argv[1]))
+np.savez(sys.argv[2], **{k: image_tools.convert_to_uint8(image_tools.resize_with_pad(v, 224, 224))
+                         for k, v in frames.items()})
+"""
+
+
 @pytest.mark.slow
-def test_a_server_traceback_becomes_an_error_record(server: OpenPIServer, tmp_path: Path) -> None:
+def test_a_server_traceback_becomes_an_error_record(server: OpenPIServer, openpi_python: Path, tmp_path: Path) -> None:
     server.answer(mode="raise", test="cli", **{"from": 2})
     server.log.unlink(missing_ok=True)
     out = tmp_path / "run"
@@ -263,16 +267,34 @@ def test_a_server_traceback_becomes_an_error_record(server: OpenPIServer, tmp_pa
         "test server refuses request 2"
     )
     assert record["steps"] == 5 and record["server"]["requests"] == 2  # the first chunk was executed
+    assert record["protocol"] == {"name": "openpi", "image_size": 256, "max_steps": 12, "seeding": "episode"}
 
-    # The first request's frames are the film's first frame (upright, agentview left of the wrist camera): the
-    # profile's 180-degree rotation is LeRobot's, exactly, and no resize happens at 224.
+    # With no option given, the first request's images are what openpi's LIBERO example sends for the same frames:
+    # rendered at 256 (the film's first frame: upright, agentview left of the wrist camera), then openpi-client's
+    # own `resize_with_pad` to 224, bit for bit.
     import cv2
 
     first = cv2.cvtColor(cv2.imread(str(out / "frames" / f"{record['key']}.png")), cv2.COLOR_BGR2RGB)
-    halves = {"observation/image": first[:, :224], "observation/wrist_image": first[:, 224:]}
+    assert first.shape == (256, 512, 3)
+    frames = tmp_path / "frames.npz"
+    np.savez(frames, **{"observation/image": first[:, :256], "observation/wrist_image": first[:, 256:]})
+    example = _reference(openpi_python, EXAMPLE_IMAGES, frames)
     request = server.requests()[0]
-    for camera, half in halves.items():
-        assert hashlib.sha256(np.ascontiguousarray(half).tobytes()).hexdigest() == request[camera]["sha256"]
+    for camera, image in example.items():
+        assert image.shape == (224, 224, 3)
+        assert hashlib.sha256(np.ascontiguousarray(image).tobytes()).hexdigest() == request[camera]["sha256"]
+
+
+@pytest.mark.slow
+def test_an_image_size_other_than_the_profiles_render_size_is_refused(server: OpenPIServer, tmp_path: Path) -> None:
+    done = run_tlcbench(*RUN, "--url", server.url, "--image-size", "224", "--out", str(tmp_path / "run"))
+    assert done.returncode == 2
+    assert error_line(done).startswith("error: --image-size 224: policy 'openpi' is evaluated on frames rendered at")
+    assert not (tmp_path / "run").exists()
+    kept = run_tlcbench(*RUN, "--url", server.url, "--image-size", "224", "--profile", "openpi_libero,render_size=none",
+                        "--episodes", "1", "--max-steps", "5", "--out", str(tmp_path / "kept"))  # fmt: skip
+    assert kept.returncode == 0, kept.stderr
+    assert stored_records(tmp_path / "kept")[0]["protocol"]["image_size"] == 224
 
 
 # -- Bad input: one line, exit 2, nothing written --

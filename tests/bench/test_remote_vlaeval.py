@@ -18,7 +18,6 @@ import contextlib
 import hashlib
 import http.client
 import json
-import os
 import socket
 import subprocess
 import sys
@@ -29,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_helpers import ENV, error_line, run_tlcbench, stored_records
+from cli_helpers import ENV, built_environment, error_line, run_tlcbench, stored_records
 from served_helpers import noted_episodes, outcome
 
 from tlcbench.bench.registry import POLICIES
@@ -247,11 +246,8 @@ def test_a_server_killed_and_restarted_is_reached_again_and_another_model_refuse
 
 @pytest.fixture(scope="module")
 def openpi_python() -> Path:
-    """.venv-openpi's interpreter (scripts/openpi_env.sh builds it once, then reuses it offline)."""
-    env = {**os.environ, "UV": str(Path(sys.executable).with_name("uv"))}
-    done = subprocess.run([ROOT / "scripts" / "openpi_env.sh"], env=env, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stdout + done.stderr
-    return ROOT / ".venv-openpi" / "bin" / "python"
+    """.venv-openpi's interpreter (openpi's own server and client)."""
+    return built_environment("openpi_env.sh", ".venv-openpi")
 
 
 def test_a_server_of_the_other_wire_is_named(server: VlaEvalServer, openpi_python: Path, tmp_path: Path) -> None:

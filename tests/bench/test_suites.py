@@ -105,7 +105,7 @@ def test_scene_handle_and_step_limit(state_env: LiberoTaskEnv) -> None:
     assert "agentview" in state_env.camera_names()
     assert "akita_black_bowl_1" in state_env.movable_objects()
     assert len(state_env.robot_joint_qpos_indexes()) == 7
-    assert state_env.max_steps == MAX_STEPS["libero_spatial"] == 280
+    assert state_env.max_steps == MAX_STEPS["libero_spatial"] == 220  # the published protocol's (openpi's)
     truncated = False
     for _ in range(state_env.max_steps):
         *_, terminated, truncated, _ = state_env.step(NOOP)

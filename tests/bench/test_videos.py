@@ -30,11 +30,12 @@ def test_videos_film_every_step_of_every_episode_and_the_report_links_them(tmp_p
     frames = decode_video(video_path(out, record["key"]).read_bytes())
     # The reset's frame and one per step; both cameras side by side, as the policy would see them (noisy).
     assert len(frames) == 1 + record["steps"] == 6
-    assert frames[0].shape == (224, 448, 3)
+    side = record["protocol"]["image_size"]  # the default protocol's render size
+    assert side == 256 and frames[0].shape == (side, 2 * side, 3)
     first = cv2.cvtColor(cv2.imread(str(frame_path(out, record["key"]))), cv2.COLOR_BGR2RGB)
-    assert first.shape == (224, 448, 3) and first.std() > 20
+    assert first.shape == (side, 2 * side, 3) and first.std() > 20
     # The PNG is lossless; the video is close to it where no noise was added (the wrist camera, right half).
-    assert np.abs(first[:, 224:].astype(int) - frames[0][:, 224:]).mean() < 8
+    assert np.abs(first[:, side:].astype(int) - frames[0][:, side:]).mean() < 8
     assert not list(out.rglob(".*.tmp"))  # written atomically
     report = CliRunner().invoke(app, ["report", str(out), "--out", str(tmp_path / "report.html")])
     assert report.exit_code == 0, report.output

@@ -5,13 +5,28 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tlcbench.bench.episodes import PerturbationSpec, RunSpec
+from tlcbench.bench.episodes import EpisodeSpec, PerturbationSpec, RunSpec
 from tlcbench.bench.registry import SUITES
 from tlcbench.bench.rollout import run_episode
 from tlcbench.bench.suites.libero import LiberoTaskEnv
 from tlcbench.policies.scripted import ScriptedExpert
 
 VISUAL = ["camera_pose", "lighting", "table_texture", "gaussian_noise"]
+
+
+class _PairedSeeds(EpisodeSpec):
+    """A perturbed episode with the env and policy seeds of its unperturbed one (as an official variant pairs).
+
+    LIBERO's reset places the objects from the env seed before the init state overwrites them, and the constraint
+    solver's warm start that placement leaves reaches the episode's physics (measured on MuJoCo 3.2.3, libero_object
+    task 1: 3.5e-5 in qpos after 122 steps between two env seeds): the same physics is asked of the same seeds."""
+
+    unperturbed: EpisodeSpec | None = None
+
+    def seeds(self) -> tuple[np.random.SeedSequence, np.random.SeedSequence, np.random.SeedSequence]:
+        assert self.unperturbed is not None
+        env, _, policy = self.unperturbed.seeds()
+        return env, super().seeds()[1], policy
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +44,8 @@ def expert_run():
             from tlcbench.bench.registry import PERTURBATIONS
 
             group = PERTURBATIONS.get(name).group
-            ep = type(episode)(**{**episode.__dict__, "perturbation": PerturbationSpec(group, name, 5, 0)})
+            ep = _PairedSeeds(**{**episode.__dict__, "perturbation": PerturbationSpec(group, name, 5, 0)})
+            object.__setattr__(ep, "unperturbed", episode)
         record = run_episode(env, policy, ep, task)
         return record, env.sim.get_state().flatten()
 
