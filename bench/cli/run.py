@@ -179,6 +179,18 @@ def _print_run_table(out: Path) -> None:
     console.print(render_rich(success_table(records, by="task")))
 
 
+def _print_plan(plan: RunPlan) -> None:
+    """The planned episodes as JSON lines, in run order: what `--dry-run` shows (and what a resume compares)."""
+    import json
+
+    plan.policy.close()
+    for episode in plan.episodes:
+        line = {"key": episode.key, "variant": episode.variant, "suite": episode.suite, "task_id": episode.task_id,
+                "init_state": episode.init_state, "perturbation": episode.perturbation.to_dict(),
+                "max_steps": episode.max_steps, "image_size": episode.image_size}  # fmt: skip
+        typer.echo(json.dumps(line, sort_keys=True))
+
+
 # -- Commands --
 
 
@@ -262,6 +274,14 @@ def run(
             rich_help_panel="Faults",
         ),
     ] = 0.0,
+    dry_run: Annotated[
+        bool,
+        typer.Option(
+            help="Plan only: print every episode the run holds (key, variant, task, init state, perturbation) as "
+            "one JSON line each, run nothing and write nothing.",
+            rich_help_panel="Execution",
+        ),
+    ] = False,
     videos: Annotated[
         bool,
         typer.Option(
@@ -358,6 +378,9 @@ def run(
         url=url, profile=profile, protocol=protocol, seeding=seeding,
     )  # fmt: skip
     plan = plan_run(request, out)
+    if dry_run:
+        _print_plan(plan)
+        return
     if envs_per_worker > 1 and not getattr(plan.policy, "batches", False):
         plan.policy.close()
         fail(f"policy '{policy}' acts for one episode at a time: --envs-per-worker needs a LeRobot policy with queues")
