@@ -39,6 +39,7 @@ nav:
   - Performance: performance.md
   - Gymnasium use: gymnasium.md
   - Fidelity to the field: fidelity.md
+  - Architecture: architecture.md
   - Development: development.md
   - Design notes: design-notes.md
   - CLI reference: cli.md

@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 
+from tlcbench.bench.core.vocab import LEVELS
 from tlcbench.perturbations.scene import Scene
 
 __all__ = [
@@ -39,7 +40,6 @@ __all__ = [
     "level_range",
 ]
 
-LEVELS = (1, 2, 3, 4, 5)
 # What a suite env observes (robot_state, pixels, privileged) and takes (a 7-dim action).
 type Observation = dict[str, Any]
 type Action = npt.NDArray[Any]

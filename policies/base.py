@@ -1,78 +1,41 @@
 """The Policy protocol the rollout calls, and the task description a policy may inspect up front.
 
-`tlcbench.policies` imports nothing else from tlcbench: the rollout in `tlcbench.bench` depends on this, not the
+`tlcbench.policies` imports nothing else from tlcbench but the shared vocabulary (`bench.core`: the identities are
+defined there and re-exported here, where a policy's author looks for them): the engine depends on this, not the
 other way round.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
+from tlcbench.bench.core.errors import Unavailable, UsageError
+from tlcbench.bench.core.ids import PolicyIdentity, TaskInfo, as_json, json_digest
+
 __all__ = [
+    "BatchPolicy",
+    "EndsEpisodes",
+    "PerEpisodeFrames",
     "Policy",
     "PolicyFactory",
     "PolicyIdentity",
     "PolicyUnavailableError",
+    "RendersAt",
     "ServedPolicy",
     "ServerInfo",
+    "TakesUrl",
+    "TalksToServer",
     "TaskInfo",
+    "TrainedOnImages",
     "UnsupportedTaskError",
     "as_json",
     "json_digest",
 ]
-
-
-def as_json(value: Any) -> Any:
-    """`value` (a served model's metadata) as JSON: numpy arrays as lists, bytes as their length and digest, keys
-    as str, so records and `json_digest` can hold it."""
-    if isinstance(value, dict):
-        return {str(k.decode() if isinstance(k, bytes) else k): as_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [as_json(v) for v in value]
-    if isinstance(value, np.ndarray | np.generic):
-        return value.tolist()
-    if isinstance(value, bytes):
-        return f"<{len(value)} bytes, sha256 {hashlib.sha256(value).hexdigest()[:16]}>"
-    return value
-
-
-def json_digest(value: Any) -> str:
-    """16 hex digits of the sha256 of `value`'s canonical JSON: the same across processes, machines and Pythons.
-
-    Episode keys and variants (bench/episodes.py) and a served model's metadata digest use it; a value that is not
-    JSON-able is refused (TypeError), never stringified into a digest.
-    """
-    text = json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-@dataclass(frozen=True)
-class TaskInfo:
-    """What a policy may know about a task before the first episode (no simulator needed)."""
-
-    suite: str
-    task_id: int
-    name: str
-    instruction: str
-    goal: tuple[tuple[str, ...], ...] = ()  # BDDL goal predicates, lower-case, e.g. ("on", "bowl_1", "plate_1")
-    objects: tuple[str, ...] = ()  # movable objects of the scene
-    fixtures: tuple[str, ...] = ()  # fixed furniture (cabinets, stoves, ...)
-
-
-@dataclass(frozen=True)
-class PolicyIdentity:
-    """What identifies a policy in episode keys and records."""
-
-    name: str
-    checkpoint: str | None = None
-    config_digest: str = ""
 
 
 @dataclass(frozen=True)
@@ -102,7 +65,7 @@ class ServerInfo:
         }
 
 
-class PolicyUnavailableError(RuntimeError):
+class PolicyUnavailableError(Unavailable):
     """The policy could not be reached (its server is down, its connection broke, no reply came in time).
 
     An infrastructure error, like a dead worker: the harness runs the episode again (`--retries`). Any other
@@ -110,7 +73,7 @@ class PolicyUnavailableError(RuntimeError):
     """
 
 
-class UnsupportedTaskError(ValueError):
+class UnsupportedTaskError(UsageError):
     """A policy that knows up front it can't pursue a task's goal refuses it, naming what it supports."""
 
 
@@ -143,14 +106,72 @@ class Policy(Protocol):
 
 
 @runtime_checkable
-class ServedPolicy(Policy, Protocol):
-    """A policy behind a server: the harness stores `server` in the manifest and, with `server_time`, in every
-    episode record (how long the episode waited on the server, in how many requests)."""
+class TalksToServer(Protocol):
+    """What of a policy behind a server the harness records: `server` in the manifest and, with `server_time`, in
+    every episode record (how long the episode waited on the server, in how many requests)."""
 
     server: ServerInfo
 
     def server_time(self) -> tuple[float, int]:
         """(seconds spent waiting on the server, requests sent) since the last reset."""
+
+
+@runtime_checkable
+class ServedPolicy(Policy, TalksToServer, Protocol):
+    """A policy behind a server (`TalksToServer`)."""
+
+
+@runtime_checkable
+class BatchPolicy(Protocol):
+    """A policy that keeps each episode's state apart and acts for several episodes in one call; with `batches`
+    the harness steps several episodes of a worker in lockstep (`--envs-per-worker`)."""
+
+    batches: bool
+
+    def begin_episode(self, seed: np.random.SeedSequence, task: TaskInfo) -> Any:
+        """A new episode's state; every random draw of the episode comes from `seed`."""
+
+    def act_batch(
+        self, states: Sequence[Any], observations: Sequence[dict[str, Any]], instructions: Sequence[str]
+    ) -> list[npt.NDArray[np.floating[Any]]]:
+        """The next action of each episode (states are updated in place)."""
+
+
+@runtime_checkable
+class PerEpisodeFrames(Protocol):
+    """A batch policy whose frame needs differ between episodes (a remote policy's chunk)."""
+
+    def episode_needs_frame(self, state: Any, step: int) -> bool: ...
+
+
+@runtime_checkable
+class EndsEpisodes(Protocol):
+    """A batch policy told when an episode ends (a remote policy frees its connection)."""
+
+    def end_episode(self, state: Any) -> None: ...
+
+
+@runtime_checkable
+class RendersAt(Protocol):
+    """A policy whose profile names the render size its reference client renders at (openpi's LIBERO: 256);
+    None: whatever the run renders."""
+
+    render_size: int | None
+
+
+@runtime_checkable
+class TrainedOnImages(Protocol):
+    """A checkpoint's camera input shape (C, H, W), or None without cameras: the planner notes a render size that
+    differs."""
+
+    image_shape: tuple[int, ...] | None
+
+
+@runtime_checkable
+class TakesUrl(Protocol):
+    """A policy factory for a model behind a server: it takes `--url` and `--profile`."""
+
+    takes_url: bool
 
 
 class PolicyFactory(Protocol):

@@ -13,12 +13,13 @@ from typing import Any
 
 import numpy as np
 
+from tlcbench.bench.core import vocab
 from tlcbench.policies.base import PolicyIdentity, TaskInfo
 
 __all__ = ["RandomPolicy", "ZeroPolicy"]
 
 # No motion, gripper open: LIBERO's own no-op.
-NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
+NOOP_ACTION = np.array(vocab.NOOP_ACTION, dtype=np.float64)
 
 
 class _Baseline:

@@ -211,7 +211,7 @@ class LeRobotPolicy:
             raise RuntimeError("act() before reset()")
         return self.act_batch([self._episode], [observation], [instruction])[0]
 
-    # -- Several episodes at once (bench.lockstep) --
+    # -- Several episodes at once (bench.engine.rollout) --
 
     def begin_episode(self, seed: np.random.SeedSequence, task: TaskInfo) -> EpisodeState:
         """A new episode's state: its own LeRobot queues, and its own generator for every sampling draw."""

@@ -20,6 +20,7 @@ from collections.abc import Collection, Iterator
 from pathlib import Path
 from typing import Any
 
+from tlcbench.bench.core.errors import UsageError
 from tlcbench.policies.libero_contract import FeatureMismatchError, check_libero_features
 
 __all__ = [
@@ -40,7 +41,7 @@ ENCODER_FIELDS = ("vision_encoder_name", "text_encoder_name", "local_encoder_nam
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UsageError):
     """A checkpoint that can't be used: not found, incomplete, of another policy, or not fitting LIBERO."""
 
 

@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tlcbench.bench.core.errors import UsageError
+
 if TYPE_CHECKING:
     from lerobot.configs import PreTrainedConfig
     from lerobot.processor import PolicyProcessorPipeline
@@ -41,7 +43,7 @@ STATE_NAMES += ["gripper_qpos_left", "gripper_qpos_right"]
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 
 
-class FeatureMismatchError(ValueError):
+class FeatureMismatchError(UsageError):
     """A policy's input or output features do not fit what the LIBERO env provides."""
 
 

@@ -16,8 +16,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from tlcbench.bench.core.record import has_outcome
 from tlcbench.reports.layouts import GROUP_COLUMNS
-from tlcbench.reports.record_format import has_outcome
 from tlcbench.reports.stats import PairedChange, paired_change
 
 __all__ = ["BasePairRow", "base_pairs", "render_base_pairs"]

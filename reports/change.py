@@ -2,7 +2,7 @@
 
 Each perturbed episode's record carries, per camera the policy reads, the mean absolute pixel difference (MAE,
 0-255) and the SSIM between its first frame and the first frame of its paired unperturbed episode (see
-`tlcbench.bench.change`). An episode's size of change is the largest over its cameras: the MAE, or 1 - SSIM
+`tlcbench.bench.engine.change`). An episode's size of change is the largest over its cameras: the MAE, or 1 - SSIM
 (`measure="ssim"`). Graded levels and LIBERO-plus's official variants are then placed on one axis::
 
     rows = change_summary(records)                  # per group, source and level: median change and success
@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from tlcbench.reports.record_format import CHANGE_KEY, has_outcome
+from tlcbench.bench.core.record import CHANGE_KEY, has_outcome
 from tlcbench.reports.stats import wilson_interval
 
 __all__ = [

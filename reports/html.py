@@ -24,9 +24,9 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
+from tlcbench.bench.core.record import MANIFEST_FILE, MEDIA_MISSING, frame_path, has_outcome, video_path
 from tlcbench.reports.coverage import coverage_line
 from tlcbench.reports.layouts import GROUP_COLUMNS, UNPERTURBED, Layout, policy_identity, policy_labels
-from tlcbench.reports.record_format import MANIFEST_FILE, MEDIA_MISSING, frame_path, has_outcome, video_path
 from tlcbench.reports.records import RunRecords
 from tlcbench.reports.render import render_layout
 

@@ -27,8 +27,10 @@ from dataclasses import dataclass, field
 from pathlib import PurePath
 from typing import Any, Literal
 
+from tlcbench.bench.core.errors import UsageError
+from tlcbench.bench.core.record import Tally, has_outcome
+from tlcbench.bench.core.vocab import LEVELS
 from tlcbench.reports.change import change_bin, change_bins, change_size, change_source
-from tlcbench.reports.record_format import Tally, has_outcome
 from tlcbench.reports.stats import PairedChange, paired_change, wilson_interval
 
 __all__ = [
@@ -55,7 +57,6 @@ BY_CHOICES: tuple[LayoutBy, ...] = ("suite", "group", "category", "level", "task
 POOLED = "Total (pooled)"
 MEAN = "Mean (columns)"
 UNPERTURBED = "none"  # the perturbation group of an unperturbed episode
-LEVELS = (1, 2, 3, 4, 5)
 # Column labels in the paper's order; other suites and groups follow, sorted, when present.
 SUITE_COLUMNS = {"libero_object": "Object", "libero_spatial": "Spatial", "libero_goal": "Goal", "libero_10": "Long-10"}
 GROUP_COLUMNS = {
@@ -72,7 +73,7 @@ GROUP_COLUMNS = {
 PRO_GROUP_COLUMNS = {"object": "Object", "position": "Position", "language": "Language", "task": "Task"}
 
 
-class LayoutError(ValueError):
+class LayoutError(UsageError):
     """The records cannot make the layout asked for; the message says why and what would work."""
 
 

@@ -24,9 +24,9 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from tlcbench.bench.core.record import Tally
 from tlcbench.reports.change import GRADED, ChangeRow
 from tlcbench.reports.layouts import UNPERTURBED, Cell, Layout, policy_identity, policy_labels
-from tlcbench.reports.record_format import Tally
 
 __all__ = [
     "change_figure",

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tlcbench.reports.record_format import EPISODES_FILE, FRAMES_DIR, VIDEOS_DIR, frame_path, video_path
+from tlcbench.bench.core.record import EPISODES_FILE, FRAMES_DIR, VIDEOS_DIR, frame_path, video_path
 
 __all__ = [
     "EPISODES_FILE",
@@ -41,7 +41,7 @@ __all__ = [
     "video_path",
 ]
 
-# The format's names are owned by record_format; re-exported here for the readers that load records.
+# The format's names are owned by bench.core.record; re-exported here for the readers that load records.
 
 
 @dataclass(frozen=True)

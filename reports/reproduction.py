@@ -21,8 +21,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from tlcbench.bench.core.record import Tally
 from tlcbench.reports.layouts import GROUP_COLUMNS, POOLED, SUITE_COLUMNS, Cell, success_layout
-from tlcbench.reports.record_format import Tally
 
 __all__ = [
     "PAPER",

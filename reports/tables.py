@@ -19,7 +19,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
-from tlcbench.reports.record_format import Tally
+from tlcbench.bench.core.record import Tally
 from tlcbench.reports.render import latex_escape
 
 if TYPE_CHECKING:  # rich is only needed by the CLI's console output

@@ -26,8 +26,8 @@ def _records(folder: Path) -> list[dict[str, Any]]:
 
 def _planned(folder: Path) -> dict[str, Any]:
     """The run's episode specs by variant, re-planned from its manifest's spec (policy aside)."""
-    from tlcbench.bench.episodes import RunSpec
-    from tlcbench.bench.registry import SUITES
+    from tlcbench.bench.engine.episodes import RunSpec
+    from tlcbench.bench.engine.registry import SUITES
     from tlcbench.policies.baselines import ZeroPolicy
 
     spec = json.loads((folder / "manifest.json").read_text())["spec"]
@@ -42,8 +42,8 @@ def _planned(folder: Path) -> dict[str, Any]:
 
 
 def _first_frame(spec: Any, camera: str) -> np.ndarray:
-    from tlcbench.bench.perturbing import episode_params, wrap
-    from tlcbench.bench.registry import SUITES
+    from tlcbench.bench.engine.perturbing import episode_params, wrap
+    from tlcbench.bench.engine.registry import SUITES
 
     suite = SUITES.get(spec.suite)
     env = suite.make_env(spec.suite, spec.task_id, image_size=spec.image_size)
@@ -89,7 +89,7 @@ def main() -> None:
                     break
         from dataclasses import replace
 
-        from tlcbench.bench.episodes import NO_PERTURBATION
+        from tlcbench.bench.engine.episodes import NO_PERTURBATION
 
         if cells:
             plain = replace(cells[0][2], perturbation=NO_PERTURBATION)

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from tlcbench.bench.episodes import RunSpec
+from tlcbench.bench.engine.episodes import RunSpec
 from tlcbench.policies.base import Policy
 
 __all__ = ["EXECUTORS", "ExecutionOptions", "execution_problem", "make_executor"]
@@ -40,7 +40,7 @@ class ExecutionOptions:
 def execution_problem(options: ExecutionOptions) -> str | None:
     """What is wrong with `options`, in one line, or None."""
     if options.executor not in EXECUTORS:
-        from tlcbench.bench.registry import UnknownNameError
+        from tlcbench.bench.engine.registry import UnknownNameError
 
         return str(UnknownNameError("executor", options.executor, EXECUTORS))
     if options.envs_per_worker < 1:
@@ -58,7 +58,7 @@ def execution_problem(options: ExecutionOptions) -> str | None:
     if options.executor != "ray" and (options.address is not None or options.gpus_per_worker):
         return "--address and --gpus-per-worker need --executor ray"
     if options.executor == "ray":
-        from tlcbench.bench.ray_executor import import_ray
+        from tlcbench.bench.engine.ray_executor import import_ray
 
         try:
             import_ray()
@@ -69,8 +69,8 @@ def execution_problem(options: ExecutionOptions) -> str | None:
 
 def make_executor(options: ExecutionOptions, spec: RunSpec, policy: Policy, suite: Any) -> Any:
     """The executor of a run; `policy` (built for validation) is used in-process or closed."""
-    from tlcbench.bench.executors import InProcessExecutor, ProcessPoolExecutor, Worker, WorkerSetup
-    from tlcbench.bench.faults import RetryingExecutor
+    from tlcbench.bench.engine.executors import InProcessExecutor, ProcessPoolExecutor, Worker, WorkerSetup
+    from tlcbench.bench.engine.faults import RetryingExecutor
 
     timeout = options.episode_timeout
     if options.executor == "local" and options.workers == 1:
@@ -87,7 +87,7 @@ def make_executor(options: ExecutionOptions, spec: RunSpec, policy: Policy, suit
         envs_per_worker=options.envs_per_worker,
     )
     if options.executor == "ray":
-        from tlcbench.bench.ray_executor import RayExecutor
+        from tlcbench.bench.engine.ray_executor import RayExecutor
 
         inner = RayExecutor(
             setup, options.workers, options.address, gpus_per_worker=options.gpus_per_worker, episode_timeout=timeout

@@ -18,24 +18,24 @@ from tlcbench.bench.cli.options import (
     PerturbOption,
     SeedOption,
     SuiteOption,
-    fail,
 )
+from tlcbench.bench.core.errors import UsageError
 
 __all__ = ["register"]
 
 
 def resolve_task(suite_name: str, task: int) -> tuple[Any, str, Any]:
     """(suite, part, task info) of `--suite/--task` (the suite's first part); exits with code 2 on bad input."""
-    from tlcbench.bench.registry import SUITES, UnknownNameError
+    from tlcbench.bench.engine.registry import SUITES, UnknownNameError
 
     try:
         suite = SUITES.get(suite_name)
     except UnknownNameError as exc:
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
     part = suite.parts[0]
     tasks = suite.tasks(part)
     if not 0 <= task < len(tasks):
-        fail(f"task id {task} out of range for {part}: valid 0..{len(tasks) - 1}")
+        raise UsageError(f"task id {task} out of range for {part}: valid 0..{len(tasks) - 1}")
     return suite, part, tasks[task]
 
 
@@ -46,8 +46,8 @@ def _base_frame_env(suite_name: str, task: int, size: int) -> tuple[Any, Any]:
 
 def _gallery_cell(env: Any, names: tuple[str, ...], level: int, seed: Any, init_state: int) -> tuple[Any, str]:
     """Both cameras side by side (upright, as LeRobot shows them) and the instruction the policy is given."""
-    from tlcbench.bench.perturbing import perturbed_reset
-    from tlcbench.bench.videos import upright_side_by_side
+    from tlcbench.bench.engine.perturbing import perturbed_reset
+    from tlcbench.bench.engine.videos import upright_side_by_side
 
     obs, info = perturbed_reset(env, names, level, seed, init_state)
     return upright_side_by_side(obs["pixels"]), info["instruction"]
@@ -66,18 +66,18 @@ def gallery(
     """A grid image: a row per perturbation, a column per level, both cameras as the policy sees them."""
     import numpy as np
 
-    from tlcbench.bench.perturbing import parse_levels, resolve_selection
-    from tlcbench.bench.registry import PluginLoadError, UnknownNameError
-    from tlcbench.bench.store import check_writable
+    from tlcbench.bench.engine.perturbing import parse_levels, resolve_selection
+    from tlcbench.bench.engine.registry import PluginLoadError, UnknownNameError
+    from tlcbench.bench.engine.store import check_writable
 
     try:
         choices = resolve_selection(perturb)
         level_set = parse_levels(levels)
         check_writable(out.parent)
     except (UnknownNameError, PluginLoadError, ValueError, OSError) as exc:
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
     if not out.name.endswith(".png"):
-        fail(f"--out must be a .png file, got {out}")
+        raise UsageError(f"--out must be a .png file, got {out}")
     env, task_info = _base_frame_env(suite, task, size)
     import matplotlib
 

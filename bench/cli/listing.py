@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from tlcbench.bench.cli.options import fail
+from tlcbench.bench.core.errors import UsageError
 
 __all__ = ["register"]
 
@@ -28,10 +28,10 @@ def list_(
     """List the registered suites, policies or perturbations with a one-line description, or a suite's variants."""
     import inspect
 
-    from tlcbench.bench.registry import POLICIES, SUITES, UnknownNameError
+    from tlcbench.bench.engine.registry import POLICIES, SUITES, UnknownNameError
 
     if kind not in LIST_KINDS:
-        fail(str(UnknownNameError("kind", kind, LIST_KINDS)))
+        raise UsageError(str(UnknownNameError("kind", kind, LIST_KINDS)))
     if kind == "variants":
         _list_variants(suite, category)
         return
@@ -55,13 +55,13 @@ def list_(
 
 
 def _list_perturbations() -> None:
-    from tlcbench.bench.perturbing import group_members
-    from tlcbench.bench.registry import PERTURBATIONS
+    from tlcbench.bench.engine.perturbing import group_members
+    from tlcbench.bench.engine.registry import PERTURBATIONS
 
     try:
         members = group_members()
     except Exception as exc:  # a plugin that fails to import names itself
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
     rows = [("group", "name", "levels", "description")]
     for group, names in members.items():
         for name in names:
@@ -78,18 +78,19 @@ def _list_variants(suite_name: str | None, category: str | None) -> None:
     """Index, name, category, parameters and whether it runs here, for each official variant of a suite."""
     import json
 
-    from tlcbench.bench.official import check_categories
-    from tlcbench.bench.registry import SUITES, UnknownNameError
-    from tlcbench.bench.suites.libero_plus import ASSETS_REASON
-    from tlcbench.bench.suites.libero_plus_variants import LiberoPlusDataError
+    from tlcbench.bench.engine.registry import SUITES, UnknownNameError
+    from tlcbench.bench.suites.libero_plus import LiberoPlusSuite
+    from tlcbench.bench.suites.libero_plus_plan import ASSETS_REASON
+    from tlcbench.bench.suites.libero_plus_variants import CATEGORIES, LiberoPlusDataError
+    from tlcbench.bench.suites.protocol import check_categories
 
-    official = [n for n in SUITES.names() if getattr(SUITES.get(n), "official", False)]
+    official = [n for n in SUITES.names() if isinstance(SUITES.get(n), LiberoPlusSuite)]
     if suite_name is None:
-        fail(f"`list variants` needs --suite, one of: {', '.join(official)}")
+        raise UsageError(f"`list variants` needs --suite, one of: {', '.join(official)}")
     if suite_name not in official:
-        fail(str(UnknownNameError("official-variant suite", suite_name, official)))
+        raise UsageError(str(UnknownNameError("official-variant suite", suite_name, official)))
     try:
-        categories = check_categories(category) if category is not None else None
+        categories = check_categories(category, CATEGORIES) if category is not None else None
         suite = SUITES.get(suite_name)
         rows = [("suite", "index", "name", "category", "parameters", "runs here")]
         for part in suite.parts:
@@ -98,7 +99,7 @@ def _list_variants(suite_name: str | None, category: str | None) -> None:
                     runs = "no: needs assets" if v.needs_assets else "yes"
                     rows.append((part, str(v.index), v.name, v.category, json.dumps(v.params), runs))
     except (UnknownNameError, ValueError, LiberoPlusDataError) as exc:
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
     for row in rows:
         typer.echo("\t".join(row))
     runnable = sum(r[5] == "yes" for r in rows[1:])

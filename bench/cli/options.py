@@ -1,4 +1,4 @@
-"""What every command of the `tlcbench` CLI shares: the one-line error exit and the options several commands take.
+"""What every command of the `tlcbench` CLI shares: the options several commands take, and the warning line.
 
 An option that means the same thing in two commands is declared once here, so its name, type and help text agree
 everywhere; a command gives only its own default::
@@ -10,12 +10,11 @@ Nothing heavy is imported here: `tlcbench --help` builds every command's options
 
 from __future__ import annotations
 
-from typing import Annotated, NoReturn
+from typing import Annotated
 
 import typer
 
 __all__ = [
-    "USAGE_ERROR",
     "CheckpointOption",
     "EpisodesOption",
     "ImageSizeOption",
@@ -31,30 +30,12 @@ __all__ = [
     "TaskOption",
     "TasksOption",
     "UrlOption",
-    "fail",
-    "parse_task_ids",
     "warn",
 ]
-
-USAGE_ERROR = 2  # bad input: nothing was written
-
-
-def fail(message: str) -> NoReturn:
-    """End the command with `error: message` on stderr and exit code 2."""
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(USAGE_ERROR)
 
 
 def warn(message: str) -> None:
     typer.echo(f"warning: {message}", err=True)
-
-
-def parse_task_ids(text: str) -> tuple[int, ...]:
-    """`--tasks 0,3,5` as ids; exits with one line on anything else."""
-    try:
-        return tuple(int(part) for part in text.split(","))
-    except ValueError:
-        fail(f"--tasks takes comma-separated task ids such as 0,3,5, got '{text}'")
 
 
 PolicyOption = Annotated[str, typer.Option(help="Policy name (see `tlcbench list policies`).", show_default=False)]

@@ -24,7 +24,8 @@ from typing import Annotated, Any
 
 import typer
 
-from tlcbench.bench.cli.options import CheckpointOption, ImageSizeOption, SuiteOption, TaskOption, fail
+from tlcbench.bench.cli.options import CheckpointOption, ImageSizeOption, SuiteOption, TaskOption
+from tlcbench.bench.core.errors import UsageError
 
 __all__ = ["register"]
 
@@ -45,7 +46,7 @@ def _parse_envs(envs: str) -> tuple[int, ...]:
     except ValueError:
         values = set()
     if not values or min(values) < 1:
-        fail(f"--envs must be a comma-separated list of integers >= 1 (e.g. 1,2,4,8), got {envs!r}")
+        raise UsageError(f"--envs must be a comma-separated list of integers >= 1 (e.g. 1,2,4,8), got {envs!r}")
     return tuple(sorted(values | {1}))
 
 
@@ -53,7 +54,8 @@ def _parse_sections(only: str) -> list[str]:
     chosen = [s.strip() for s in only.split(",") if s.strip()] if only != "all" else list(SECTIONS)
     unknown = [s for s in chosen if s not in SECTIONS]
     if unknown or not chosen:
-        fail(f"unknown --only section(s) {', '.join(unknown) or '(none)'}; valid: all or {', '.join(SECTIONS)}")
+        named = ", ".join(unknown) or "(none)"
+        raise UsageError(f"unknown --only section(s) {named}; valid: all or {', '.join(SECTIONS)}")
     return chosen
 
 
@@ -108,7 +110,7 @@ def _build_policies(root: Path, size: int, real_size: bool, sections: list[str])
     )
 
     if real_size:
-        from tlcbench.bench.registry import POLICIES
+        from tlcbench.bench.engine.registry import POLICIES
 
         clip = build_real_size_clip(root / "clip-vit-b16", image_size=size)
         policy = POLICIES.get("multi_task_dit").untrained(
@@ -163,7 +165,7 @@ def perf(
     """Measure harness overhead, lazy rendering, lerobot_eval, worker scaling, memory and perturbation costs."""
     from rich.console import Console
 
-    from tlcbench.bench.registry import POLICIES, SUITES, UnknownNameError
+    from tlcbench.bench.engine.registry import POLICIES, SUITES, UnknownNameError
     from tlcbench.bench.tools import perf as measure
     from tlcbench.policies.lerobot_checkpoint import quiet_loading
 
@@ -172,24 +174,24 @@ def perf(
     for name, value, low in (("episodes", episodes, 1), ("max-steps", max_steps, 1), ("repeats", repeats, 1),
                              ("frames", frames, 1), ("size", size, 16)):  # fmt: skip
         if value < low:
-            fail(f"--{name} must be at least {low}, got {value}")
+            raise UsageError(f"--{name} must be at least {low}, got {value}")
     if size % 16:
-        fail(f"--size must be a multiple of 16 (the tiny encoders' patch size), got {size}")
+        raise UsageError(f"--size must be a multiple of 16 (the tiny encoders' patch size), got {size}")
     try:
         part = SUITES.get(suite).parts[0]
         if policy != "tiny":
             POLICIES.get(policy)
     except UnknownNameError as exc:
-        fail(str(exc) + ("" if policy == "tiny" else " (or 'tiny')"))
+        raise UsageError(str(exc) + ("" if policy == "tiny" else " (or 'tiny')")) from exc
     n_tasks = len(SUITES.get(suite).tasks(part))
     if not 0 <= task < n_tasks:
-        fail(f"task id {task} out of range for {part}: valid 0..{n_tasks - 1}")
+        raise UsageError(f"task id {task} out of range for {part}: valid 0..{n_tasks - 1}")
     if (policy == "tiny") != (checkpoint is None):
-        fail("--checkpoint goes with --policy <name>; without both, the offline 'tiny' policies are used")
+        raise UsageError("--checkpoint goes with --policy <name>; without both, the offline 'tiny' policies are used")
     if checkpoint is not None and not Path(checkpoint).is_dir():
-        fail(f"--checkpoint {checkpoint} is not a folder")
+        raise UsageError(f"--checkpoint {checkpoint} is not a folder")
     if real_size and checkpoint is not None:
-        fail("--real-size builds its own policy: leave out --checkpoint")
+        raise UsageError("--real-size builds its own policy: leave out --checkpoint")
 
     console = Console(width=140)  # one line per note, also when piped to a file
     setup = measure.PerfSetup(part, task, episodes, max_steps, repeats, size, seed)
@@ -221,7 +223,7 @@ def _run_policy_sections(
     results: dict,
     lockstep: tuple[int, ...],
 ) -> None:
-    from tlcbench.bench.executors import build_policy
+    from tlcbench.bench.engine.registry import build_policy
     from tlcbench.bench.tools import perf as measure
     from tlcbench.bench.tools.perf_batch import batch_scaling
     from tlcbench.bench.tools.perf_plan import CannotBatchError
@@ -247,7 +249,7 @@ def _run_policy_sections(
             try:
                 comparisons = batch_scaling(setup, name, folder, lockstep)
             except CannotBatchError as exc:
-                fail(f"--only batch: {exc}")
+                raise UsageError(f"--only batch: {exc}") from exc
             for comparison in comparisons:
                 comparison.notes["policy"] = label
                 results.setdefault("batch", []).append(comparison)
@@ -257,7 +259,7 @@ def _run_policy_sections(
             try:
                 comparisons = _plan_comparisons(label, name, folder, setup, lockstep)
             except CannotBatchError as exc:
-                fail(f"--only plan: {exc}")
+                raise UsageError(f"--only plan: {exc}") from exc
             for comparison in comparisons:
                 results.setdefault("plan", []).append(comparison)
                 _print_comparison(console, comparison)
@@ -316,7 +318,7 @@ def _served_sections(
 
 def _plan_comparisons(label: str, name: str, folder: Path, setup: Any, lockstep: tuple[int, ...]) -> list[Any]:
     """Seconds per episode of one batched plan of K episodes against one (no simulator: the network alone)."""
-    from tlcbench.bench.executors import build_policy
+    from tlcbench.bench.engine.registry import build_policy
     from tlcbench.bench.tools.perf import Comparison
     from tlcbench.bench.tools.perf_plan import check_batches, plan_device, plan_seconds
 

@@ -27,9 +27,9 @@ from tlcbench.bench.cli.options import (
     SuiteOption,
     TasksOption,
     UrlOption,
-    fail,
 )
-from tlcbench.bench.cli.planning import RunRequest, build_policy_or_fail, plan_run
+from tlcbench.bench.core.errors import UsageError
+from tlcbench.bench.core.vocab import DEFAULT_EPISODES, TRAINED_IMAGE_SIZE
 
 __all__ = ["register"]
 
@@ -60,7 +60,7 @@ def info(
     """Print a policy's parameter counts, trainable and frozen (real encoder shapes, random weights, offline)."""
     import torch
 
-    from tlcbench.bench.registry import POLICIES, PluginLoadError, UnknownNameError
+    from tlcbench.bench.engine.registry import POLICIES, PluginLoadError, UnknownNameError
     from tlcbench.policies.lerobot_adapter import LeRobotPolicy
     from tlcbench.policies.lerobot_checkpoint import check_encoders_reachable, quiet_loading
     from tlcbench.policies.param_counts import ENCODER_ARCHITECTURES, count_parameters, random_weight_encoders
@@ -69,14 +69,16 @@ def info(
     try:
         cls = POLICIES.get(name)
     except (UnknownNameError, PluginLoadError) as exc:
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
     if not (isinstance(cls, type) and issubclass(cls, LeRobotPolicy)):
-        fail(f"policy '{name}' loads no weights: it has no parameters to count")
+        raise UsageError(f"policy '{name}' loads no weights: it has no parameters to count")
     if checkpoint is not None:
-        model = build_policy_or_fail(name, checkpoint).policy
+        from tlcbench.bench.engine.plan import build_checked_policy
+
+        model = build_checked_policy(name, checkpoint).policy
         source = checkpoint
     elif cls.policy_type is None:
-        fail(f"policy '{name}' takes its type from a checkpoint: pass --checkpoint")
+        raise UsageError(f"policy '{name}' takes its type from a checkpoint: pass --checkpoint")
     else:
         from lerobot.policies.factory import get_policy_class
 
@@ -91,7 +93,7 @@ def info(
                     model = get_policy_class(config.type)(config)
         except Exception as exc:  # e.g. a VLM whose config is only on the hub
             reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-            fail(f"cannot build '{name}' offline ({reason}); pass --checkpoint")
+            raise UsageError(f"cannot build '{name}' offline ({reason}); pass --checkpoint") from exc
         source = "LIBERO features (2 cameras 224x224, state 8, action 7), paper defaults, random weights"
     counts = count_parameters(model)
     typer.echo(f"{name} ({model.config.type}): {counts.total:,} parameters ({counts.total / 1e9:.2f}B) [{source}]")
@@ -115,21 +117,23 @@ def record(
     url: UrlOption = None,
     profile: ProfileOption = None,
     tasks: TasksOption = None,
-    episodes: EpisodesOption = 5,
+    episodes: EpisodesOption = DEFAULT_EPISODES,
     seed: SeedOption = 0,
     max_steps: MaxStepsOption = None,
-    image_size: ImageSizeOption = 224,
+    image_size: ImageSizeOption = TRAINED_IMAGE_SIZE,
     videos: Annotated[bool, typer.Option(help="Store MP4 videos instead of PNG frames.")] = False,
 ) -> None:
     """Record rollouts of a policy as a LeRobotDataset (both cameras, 8-dim state, actions, task).
 
     The episodes are those `tlcbench run` plans for the same options (same init states and seeds).
     """
+    from tlcbench.bench.engine.plan import RunRequest, plan_run
     from tlcbench.bench.tools.recording import write_dataset
 
     request = RunRequest(
-        policy, checkpoint, suite, tasks, episodes, seed, max_steps, image_size=image_size, url=url, profile=profile
-    )
+        policy=policy, suite=suite, checkpoint=checkpoint, tasks=tasks, episodes=episodes, seed=seed,
+        max_steps=max_steps, image_size=image_size, url=url, profile=profile,
+    )  # fmt: skip
     plan = plan_run(request, out, new_folder=True)
     wrote = write_dataset(plan.policy, plan.suite, plan.episodes, plan.spec.image_size, out, videos)
     typer.echo(

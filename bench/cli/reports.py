@@ -21,7 +21,8 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import typer
 
-from tlcbench.bench.cli.options import InitStateOption, LevelsOption, PerturbOption, SeedOption, SuiteOption, fail, warn
+from tlcbench.bench.cli.options import InitStateOption, LevelsOption, PerturbOption, SeedOption, SuiteOption, warn
+from tlcbench.bench.core.errors import UsageError
 
 if TYPE_CHECKING:
     from tlcbench.reports.layouts import Layout, LayoutBy
@@ -59,7 +60,7 @@ def _load(runs: list[Path], suite: str | None, group: str | None) -> tuple[list[
     try:
         loaded = load_runs(runs)
     except (FileNotFoundError, ValueError) as exc:
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
     for run in loaded:
         for line in run.corrupt:
             warn(f"skipped corrupt record at {line.path}:{line.line_no}")
@@ -74,7 +75,7 @@ def _load(runs: list[Path], suite: str | None, group: str | None) -> tuple[list[
             continue
         present = sorted({str(read(r)) for r in records})
         if value not in present:
-            fail(f"no episodes of {name} '{value}' in these runs; valid: {', '.join(present)}")
+            raise UsageError(f"no episodes of {name} '{value}' in these runs; valid: {', '.join(present)}")
         records = [r for r in records if str(read(r)) == value]
     return loaded, records
 
@@ -85,7 +86,7 @@ def _layout(records: list[dict[str, Any]], by: LayoutBy, vs: str | None = None, 
     try:
         layout = success_layout(records, by, reference=vs, with_mean=mean)
     except LayoutError as exc:
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
     # A paired comparison without pairs is blank, not wrong; say why, once per policy.
     unpaired = {row.policy for row in layout.rows if row.changes is not None}
     unpaired -= {row.policy for row in layout.rows if row.changes and any(c.pairs for c in row.changes)}
@@ -137,7 +138,9 @@ def table(
         from tlcbench.reports.base_pairs import base_pairs, render_base_pairs
 
         if coverage is None:
-            fail("--base pairs official variants (libero_plus_* runs) with their base task; these runs have none")
+            raise UsageError(
+                "--base pairs official variants (libero_plus_* runs) with their base task; these runs have none"
+            )
         _, base_records = _load(base, None, None)
         typer.echo(render_base_pairs(base_pairs(records, base_records)), nl=False)
 
@@ -152,7 +155,7 @@ def plot(
 
     _, records = _load(runs, suite, None)
     if out.exists() and not out.is_dir():
-        fail(f"--out {out} is a file; the figures need a folder")
+        raise UsageError(f"--out {out} is a file; the figures need a folder")
     shown = [by for by in _layouts_for(records) if by not in ("task", "change")]  # the change figure needs no layout
     figures = _figures(records, {by: _layout(records, by) for by in shown})
     try:
@@ -160,7 +163,7 @@ def plot(
             for path in save_figure(figure, out / name):
                 typer.echo(str(path))
     except OSError as exc:
-        fail(f"cannot write the figures to {out}: {exc}")
+        raise UsageError(f"cannot write the figures to {out}: {exc}") from exc
 
 
 def _layouts_for(records: list[dict[str, Any]]) -> list[LayoutBy]:
@@ -203,14 +206,14 @@ def report(
 
     loaded, records = _load(runs, suite, None)
     if out.is_dir():
-        fail(f"--out {out} is a folder; give the HTML file to write, e.g. {out / 'report.html'}")
+        raise UsageError(f"--out {out} is a folder; give the HTML file to write, e.g. {out / 'report.html'}")
     layouts = {by: _layout(records, by, vs) for by in _layouts_for(records)}
     figures = _figures(records, layouts)
     inputs = ReportInputs(title=title, runs=loaded, records=records, layouts=layouts, figures=figures)
     try:
         write_report(inputs, out)
     except OSError as exc:
-        fail(f"cannot write {out}: {exc}")
+        raise UsageError(f"cannot write {out}: {exc}") from exc
     typer.echo(f"report: {out}")
 
 
@@ -229,7 +232,7 @@ MapsCheckpointOption = Annotated[
 
 def _tlc_dit_family() -> list[str]:
     """The registered policies that keep local feature maps: TLC-DiT and its ablations (plugins included)."""
-    from tlcbench.bench.registry import POLICIES
+    from tlcbench.bench.engine.registry import POLICIES
     from tlcbench.policies.lerobot_adapter import TLCDiTAdapter
 
     family = []
@@ -245,42 +248,44 @@ def _tlc_dit_family() -> list[str]:
 
 def _maps_policies(policies: list[str], checkpoints: list[str], labels: list[str]) -> list[str]:
     """The policy name of each checkpoint; exits on a count mismatch or a policy that keeps no local maps."""
-    from tlcbench.bench.registry import POLICIES, PluginLoadError, UnknownNameError
+    from tlcbench.bench.engine.registry import POLICIES, PluginLoadError, UnknownNameError
 
     if len(policies) not in (1, len(checkpoints)):
-        fail(f"give --policy once, or once per --checkpoint ({len(checkpoints)}), got {len(policies)}")
+        raise UsageError(f"give --policy once, or once per --checkpoint ({len(checkpoints)}), got {len(policies)}")
     if labels and len(labels) != len(checkpoints):
-        fail(f"give --label once per --checkpoint ({len(checkpoints)}), got {len(labels)}")
+        raise UsageError(f"give --label once per --checkpoint ({len(checkpoints)}), got {len(labels)}")
     family = _tlc_dit_family()
     for name in policies:
         try:
             POLICIES.check(name)
         except (UnknownNameError, PluginLoadError) as exc:
-            fail(str(exc))
+            raise UsageError(str(exc)) from exc
         if name not in family:
-            fail(f"policy '{name}' keeps no local feature maps; maps takes a TLC-DiT policy: {', '.join(family)}")
+            raise UsageError(
+                f"policy '{name}' keeps no local feature maps; maps takes a TLC-DiT policy: {', '.join(family)}"
+            )
     return policies * len(checkpoints) if len(policies) == 1 else policies
 
 
 def _maps_output(out: Path, seed: int, init_state: int) -> None:
-    from tlcbench.bench.store import check_writable
+    from tlcbench.bench.engine.store import check_writable
     from tlcbench.bench.suites.libero import N_INIT_STATES
 
     if out.suffix.lower() != ".png" or out.is_dir():
-        fail(f"--out must be a .png file, got {out}")
+        raise UsageError(f"--out must be a .png file, got {out}")
     try:
         check_writable(out.parent)
     except OSError as exc:
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
     if seed < 0:
-        fail(f"--seed must be non-negative, got {seed}")
+        raise UsageError(f"--seed must be non-negative, got {seed}")
     if not 0 <= init_state < N_INIT_STATES:
-        fail(f"--init-state must be in 0..{N_INIT_STATES - 1}, got {init_state}")
+        raise UsageError(f"--init-state must be in 0..{N_INIT_STATES - 1}, got {init_state}")
 
 
 def _load_tlc_dit(names: list[str], checkpoints: list[str]) -> list[Any]:
     """The adapters, one per checkpoint; exits with one line (closing those loaded) if one cannot be loaded."""
-    from tlcbench.bench.executors import build_policy
+    from tlcbench.bench.engine.registry import build_policy
 
     adapters: list[Any] = []
     for name, path in zip(names, checkpoints, strict=True):
@@ -296,7 +301,7 @@ def _load_tlc_dit(names: list[str], checkpoints: list[str]) -> list[Any]:
         if message is not None:
             for adapter in adapters:
                 adapter.close()
-            fail(message)
+            raise UsageError(message)
     return adapters
 
 
@@ -332,8 +337,8 @@ def maps(
     import numpy as np
 
     from tlcbench.bench.cli.gallery import resolve_task
-    from tlcbench.bench.perturbing import parse_levels, resolve_selection
-    from tlcbench.bench.registry import PluginLoadError, UnknownNameError
+    from tlcbench.bench.engine.perturbing import parse_levels, resolve_selection
+    from tlcbench.bench.engine.registry import PluginLoadError, UnknownNameError
     from tlcbench.bench.tools.maps import conditions_of, policy_views, render_conditions
     from tlcbench.reports.feature_maps import MapCell, MapRow, feature_maps_figure
 
@@ -341,7 +346,7 @@ def maps(
     try:
         conditions = conditions_of(resolve_selection(perturb), parse_levels(levels))
     except (UnknownNameError, PluginLoadError, ValueError) as exc:
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
     names = _maps_policies(policy, checkpoint, label or [])
     suite_entry, part, task_info = resolve_task(suite, task)
     adapters = _load_tlc_dit(names, checkpoint)
@@ -364,7 +369,7 @@ def maps(
     try:
         figure.savefig(out, dpi=120)
     except OSError as exc:
-        fail(f"cannot write {out}: {exc}")
+        raise UsageError(f"cannot write {out}: {exc}") from exc
     typer.echo(f"maps: {out} ({len(rows)} checkpoint(s) x {len(conditions)} condition(s))")
 
 

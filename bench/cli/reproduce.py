@@ -18,11 +18,9 @@ from typing import Annotated, Any
 
 import typer
 
-from tlcbench.bench.cli.options import fail
+from tlcbench.bench.core.errors import CheckFailed, UsageError
 
 __all__ = ["register"]
-
-STAGE_FAILED = 1
 
 
 def reproduce(
@@ -49,7 +47,7 @@ def reproduce(
     try:
         plan = load_recipe(recipe)
     except RecipeError as exc:
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
     out = out if out is not None else Path("runs") / "reproduce" / plan.name
     stages = plan_stages(plan, out)
     if dry_run:
@@ -63,11 +61,9 @@ def reproduce(
     try:
         run_stages(stages, out, echo=lambda line: typer.echo(line, err=True), local_only=plan.local_only)
     except RecipeError as exc:
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
     except StageError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        typer.echo("re-run the same command to continue from here", err=True)
-        raise typer.Exit(STAGE_FAILED) from None
+        raise CheckFailed(f"error: {exc}\nre-run the same command to continue from here") from None
     tables_dir = out / "tables"
     tables_dir.mkdir(parents=True, exist_ok=True)
     runs = eval_records(stages)

@@ -23,12 +23,12 @@ from tlcbench.bench.cli.options import (
     SeedOption,
     TasksOption,
     UrlOption,
-    fail,
 )
-from tlcbench.bench.cli.planning import OfficialOptions, RunPlan, RunRequest, plan_run
+from tlcbench.bench.core.errors import RunStopped, UsageError
 
 if TYPE_CHECKING:
     from tlcbench.bench.cli.execution import ExecutionOptions
+    from tlcbench.bench.engine.plan import RunPlan
 
 __all__ = ["register", "run"]
 
@@ -59,7 +59,7 @@ class _RunProgress:
             TimeRemainingColumn,
         )
 
-        from tlcbench.reports.record_format import Tally
+        from tlcbench.bench.core.record import Tally
 
         self.tally = Tally()
         for record in stored:
@@ -91,25 +91,23 @@ def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
     from rich.console import Console
 
     from tlcbench.bench.cli.execution import make_executor
-    from tlcbench.bench.driver import STORAGE_FULL_EXIT, DriveOutcome, build_manifest, drive, resume_command
-    from tlcbench.bench.protocols import legacy_hint
-    from tlcbench.bench.store import EPISODES_FILE, ResultStore, SpecMismatchError, StorageFullError
-    from tlcbench.policies.base import ServerInfo
+    from tlcbench.bench.core.protocols import legacy_hint
+    from tlcbench.bench.engine.driver import STORAGE_FULL_EXIT, DriveOutcome, build_manifest, drive, resume_command
+    from tlcbench.bench.engine.store import EPISODES_FILE, ResultStore, SpecMismatchError, StorageFullError
+    from tlcbench.policies.base import ServedPolicy
 
     run_id = uuid.uuid4().hex
     store = ResultStore(plan.out)
     try:
-        server = getattr(plan.policy, "server", None)  # a policy behind a server: the manifest says which
-        server = server if isinstance(server, ServerInfo) else None
+        server = plan.policy.server if isinstance(plan.policy, ServedPolicy) else None  # the manifest says which
         done = store.open(build_manifest(plan.spec, plan.policy.identity, run_id, sys.argv[1:], server))
     except StorageFullError as exc:  # not even the manifest fits
         plan.policy.close()
-        typer.echo(f"error: {exc}; nothing was stored", err=True)
-        raise typer.Exit(STORAGE_FULL_EXIT) from None
+        raise RunStopped(f"error: {exc}; nothing was stored", STORAGE_FULL_EXIT) from None
     except (SpecMismatchError, ValueError, RuntimeError, OSError) as exc:  # another run's, in use, or damaged
         plan.policy.close()
         hint = legacy_hint(exc.differences) if isinstance(exc, SpecMismatchError) else None
-        fail(f"{exc}{f'; {hint}' if hint else ''}")
+        raise UsageError(f"{exc}{f'; {hint}' if hint else ''}") from exc
     outcome = DriveOutcome()
     with store:
         todo = [e for e in plan.episodes if e.key not in done]
@@ -132,24 +130,24 @@ def _execute(plan: RunPlan, options: ExecutionOptions) -> None:
             err.print(f"ran {outcome.records} episodes, {outcome.errors} errors")
         else:
             plan.policy.close()
-    # Plain echo: a console would wrap the command line, and a wrapped command cannot be pasted back.
+    # Plain lines: a console would wrap the command line, and a wrapped command cannot be pasted back.
     if outcome.storage_full:
-        typer.echo(
+        raise RunStopped(
             f"error: stopped: {outcome.storage_full}; finished episodes are kept in {plan.out}; "
             f"free some space, then resume with: {resume_command()}",
-            err=True,
+            outcome.exit_code,
         )
-    elif outcome.too_many_errors:
-        typer.echo(
+    if outcome.too_many_errors:
+        raise RunStopped(
             f"error: stopped: {outcome.errors} error records, more than --max-errors {options.max_errors}; "
             f"finished episodes are kept in {plan.out}; resume with: {resume_command()}",
-            err=True,
+            outcome.exit_code,
         )
-    elif outcome.interrupted:
-        typer.echo(f"interrupted: finished episodes are kept in {plan.out}; resume with:", err=True)
-        typer.echo(f"  {resume_command()}", err=True)
-    if outcome.exit_code:
-        raise typer.Exit(outcome.exit_code)
+    if outcome.interrupted:
+        raise RunStopped(
+            f"interrupted: finished episodes are kept in {plan.out}; resume with:\n  {resume_command()}",
+            outcome.exit_code,
+        )
     _print_run_table(plan.out)
     typer.echo(f"results: {plan.out / EPISODES_FILE}")
 
@@ -353,37 +351,40 @@ def run(
     On a LIBERO-PRO suite (libero_pro, libero_*_{object,swap,lan,task}, libero_object_temp_*) every episode meets
     the suite's own change; `--episodes 50` is LIBERO-PRO's protocol.
     """
-    if grid is not None:
-        from tlcbench.bench.perturbing import GRIDS
-
-        preset = GRIDS[grid]() if grid in GRIDS else {}
-        suite = suite or preset.get("suite")
-        episodes = episodes or preset.get("episodes")
-    if suite is None:
-        fail("missing option --suite (see `tlcbench list suites`)")
-    episodes = episodes if episodes is not None else (1 if suite.startswith("libero_plus") else 5)
-    out = out if out is not None else Path("runs") / f"{policy}-{suite}-seed{seed}"
     from tlcbench.bench.cli.execution import ExecutionOptions, execution_problem
+    from tlcbench.bench.engine.plan import RunRequest, plan_run
+    from tlcbench.bench.suites.protocol import BenchmarkOptions
+    from tlcbench.policies.base import BatchPolicy
 
     options = ExecutionOptions(
         workers, executor, address, gpus_per_worker, retries, max_errors, episode_timeout, videos=videos,
         envs_per_worker=envs_per_worker, stop_grace=stop_grace,
     )  # fmt: skip
     if (problem := execution_problem(options)) is not None:
-        fail(problem)
-    official = OfficialOptions(category, sample, robot_init, prompt, liberoplus_assets)
+        raise UsageError(problem)
+    benchmark = BenchmarkOptions(
+        category=category, sample=sample, robot_init=robot_init, prompt=prompt, assets=liberoplus_assets
+    )
     request = RunRequest(
-        policy, checkpoint, suite, tasks, episodes, seed, max_steps, workers,
-        image_size=image_size, perturb=perturb, levels=levels, variants=variants, grid=grid, official=official,
-        url=url, profile=profile, protocol=protocol, seeding=seeding,
+        policy=policy, suite=suite, checkpoint=checkpoint, tasks=tasks, episodes=episodes, seed=seed,
+        max_steps=max_steps, workers=workers, image_size=image_size, perturb=perturb, levels=levels,
+        variants=variants, grid=grid, benchmark=benchmark, url=url, profile=profile, protocol=protocol,
+        seeding=seeding,
     )  # fmt: skip
+    if out is None:
+        from tlcbench.bench.engine.perturbing import GRIDS
+
+        named = suite or (GRIDS[grid]().get("suite") if grid in GRIDS else None) or "none"
+        out = Path("runs") / f"{policy}-{named}-seed{seed}"
     plan = plan_run(request, out)
     if dry_run:
         _print_plan(plan)
         return
-    if envs_per_worker > 1 and not getattr(plan.policy, "batches", False):
+    if envs_per_worker > 1 and not (isinstance(plan.policy, BatchPolicy) and plan.policy.batches):
         plan.policy.close()
-        fail(f"policy '{policy}' acts for one episode at a time: --envs-per-worker needs a LeRobot policy with queues")
+        raise UsageError(
+            f"policy '{policy}' acts for one episode at a time: --envs-per-worker needs a LeRobot policy with queues"
+        )
     _execute(plan, options)
 
 

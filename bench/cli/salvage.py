@@ -1,6 +1,6 @@
 """`tlcbench salvage RUN`: keep the readable records of a run folder whose log was damaged in the middle.
 
-A run refuses to resume on such a log and names the line (`bench.store`); this moves the unreadable lines to
+A run refuses to resume on such a log and names the line (`bench.engine.store`); this moves the unreadable lines to
 `episodes.damaged.jsonl` (kept, for inspection) so that the run's own command resumes and re-runs their episodes.
 """
 
@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from tlcbench.bench.cli.options import fail
+from tlcbench.bench.core.errors import UsageError
 
 __all__ = ["register"]
 
@@ -21,12 +21,12 @@ def salvage(
 ) -> None:
     """Move the damaged lines of a run folder's log aside (torn, not JSON, not a record, a key twice), keeping
     every readable record; then the run's command resumes it. Refused while a run holds the folder."""
-    from tlcbench.bench.store import DAMAGED_FILE, EPISODES_FILE, salvage_log
+    from tlcbench.bench.engine.store import DAMAGED_FILE, EPISODES_FILE, salvage_log
 
     try:
         done = salvage_log(out)
     except (OSError, RuntimeError) as exc:  # no log there, or a run holds the folder
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
     if not done.moved:
         typer.echo(f"{out / EPISODES_FILE}: {done.kept} records, nothing damaged")
         return

@@ -11,7 +11,8 @@ from typing import Annotated
 
 import typer
 
-from tlcbench.bench.cli.options import CheckpointOption, PolicyOption, SeedOption, fail, warn
+from tlcbench.bench.cli.options import CheckpointOption, PolicyOption, SeedOption, warn
+from tlcbench.bench.core.errors import UsageError
 
 __all__ = ["register"]
 
@@ -49,33 +50,33 @@ def serve(
     """
     import asyncio
 
-    from tlcbench.bench.cli.planning import build_policy_or_fail
+    from tlcbench.bench.engine.plan import build_checked_policy
     from tlcbench.bench.serving.model import ServedModel
     from tlcbench.bench.serving.server import PolicyServer
     from tlcbench.policies.remote.connection import is_loopback
 
     if not 0 <= port <= 65535:
-        fail(f"--port must be in 0..65535, got {port}")
+        raise UsageError(f"--port must be in 0..65535, got {port}")
     if max_batch < 1:
-        fail(f"--max-batch must be at least 1, got {max_batch}")
+        raise UsageError(f"--max-batch must be at least 1, got {max_batch}")
     if batch_wait_ms < 0:
-        fail(f"--batch-wait-ms must not be negative, got {batch_wait_ms}")
+        raise UsageError(f"--batch-wait-ms must not be negative, got {batch_wait_ms}")
     if inference_threads < 1:
-        fail(f"--inference-threads must be at least 1, got {inference_threads}")
+        raise UsageError(f"--inference-threads must be at least 1, got {inference_threads}")
     if seed < 0:
-        fail(f"--seed must be non-negative, got {seed}")
+        raise UsageError(f"--seed must be non-negative, got {seed}")
     api_key = os.environ.get(API_KEY_ENV) or None
     if not is_loopback(host) and api_key is None:
         warn(f"serving on {host} without an API key: anyone who reaches it can use the policy (set ${API_KEY_ENV})")
     options = {"device": device} if device is not None else {}
-    loaded = build_policy_or_fail(policy, checkpoint, **options)
+    loaded = build_checked_policy(policy, checkpoint, **options)
     try:
         model = ServedModel(loaded, lanes=inference_threads)
         server = PolicyServer(
             model, host=host, port=port, max_batch=max_batch, batch_wait_ms=batch_wait_ms, api_key=api_key, seed=seed
         )
     except ValueError as exc:
-        fail(str(exc))
+        raise UsageError(str(exc)) from exc
 
     def ready(bound: int) -> None:
         who = loaded.identity
@@ -87,7 +88,7 @@ def serve(
     try:
         asyncio.run(server.run(ready))
     except OSError as exc:
-        fail(f"cannot listen on {host}:{port}: {exc.strerror or exc}")
+        raise UsageError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from exc
     finally:
         model.close()
         loaded.close()

@@ -22,7 +22,8 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from tlcbench.bench.protocols import DEFAULT_PROTOCOL, PROTOCOLS
+from tlcbench.bench.core import vocab
+from tlcbench.bench.core.protocols import DEFAULT_PROTOCOL, PROTOCOLS
 from tlcbench.bench.suites.fixture_stream import enter_stream, sampler_copies
 from tlcbench.bench.suites.libero_state import privileged_state
 from tlcbench.bench.suites.libero_tasks import control_env, init_states, suite_tasks
@@ -45,9 +46,9 @@ __all__ = [
 MAX_STEPS = dict(PROTOCOLS[DEFAULT_PROTOCOL].max_steps)
 # robosuite camera -> LeRobot's key under observation["pixels"].
 CAMERA_KEYS = {"agentview": "image", "robot0_eye_in_hand": "image2"}
-NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
+NOOP_ACTION = np.array(vocab.NOOP_ACTION, dtype=np.float64)
 SETTLE_STEPS = 10
-N_INIT_STATES = 50
+N_INIT_STATES = vocab.N_INIT_STATES
 
 
 @dataclass(frozen=True)

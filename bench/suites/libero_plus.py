@@ -19,16 +19,16 @@ scene of its own. Light, background and `_add_` variants need a user's copy of L
 
 from __future__ import annotations
 
-import zlib
-from collections.abc import Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache, partial
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
-import numpy as np
-
+from tlcbench.bench.core.errors import UsageError
+from tlcbench.bench.suites import libero_plus_plan
 from tlcbench.bench.suites.libero import CAMERA_KEYS, MAX_STEPS, LiberoTaskEnv
 from tlcbench.bench.suites.libero_plus_assets import check_assets, runnable, scene_options
+from tlcbench.bench.suites.libero_plus_plan import PROMPTS, sample_variants
 from tlcbench.bench.suites.libero_plus_poses import agentview_pose, robot_init_qpos
 from tlcbench.bench.suites.libero_plus_scenes import variant_scene
 from tlcbench.bench.suites.libero_plus_variants import (
@@ -42,15 +42,17 @@ from tlcbench.bench.suites.libero_plus_variants import (
     variant_instruction,
 )
 from tlcbench.bench.suites.libero_tasks import suite_tasks
+from tlcbench.bench.suites.protocol import BenchmarkOptions, Selection, cli_flag
 from tlcbench.perturbations.liberoplus import ROBOT_INIT_MODES
 from tlcbench.perturbations.liberoplus_noise import noise_kind, noise_params
-from tlcbench.policies.base import TaskInfo
+from tlcbench.policies.base import PolicyIdentity, TaskInfo
+
+if TYPE_CHECKING:
+    from tlcbench.bench.engine.episodes import EpisodeSpec, RunSpec
 
 __all__ = ["PROMPTS", "LiberoPlusSuite", "check_assets", "runnable", "sample_variants", "severity_bucket"]
 
-PROMPTS = ("clean", "leaky")
 BENCHMARK = "libero_plus"
-ASSETS_REASON = "they need LIBERO-plus's assets zip (light, texture scenes, new objects): --liberoplus-assets DIR"
 
 
 def _problem_class(bddl_text: str) -> str:
@@ -99,6 +101,18 @@ class LiberoPlusSuite:
     cameras: ClassVar[tuple[str, ...]] = tuple(CAMERA_KEYS)
     fixture_streams: ClassVar[bool] = True  # its envs take reset(options={"fixture_stream": ...})
     official: ClassVar[bool] = True  # its tasks are official variants with fixed perturbations
+    default_episodes: ClassVar[int] = 1  # one per variant, at init state 0
+
+    def run_fields(
+        self, options: BenchmarkOptions, *, perturbed: bool, flag: Callable[[str], str] = cli_flag
+    ) -> dict[str, Any]:
+        return libero_plus_plan.run_fields(self, options, perturbed=perturbed, flag=flag)
+
+    def select(self, spec: RunSpec) -> Selection:
+        return libero_plus_plan.selection(spec, self)
+
+    def plan(self, spec: RunSpec, policy: PolicyIdentity) -> list[EpisodeSpec]:
+        return libero_plus_plan.plan_variants(spec, self, policy)
 
     @staticmethod
     def base_part(part: str) -> str:
@@ -153,9 +167,9 @@ class LiberoPlusSuite:
     ) -> tuple[str, str, int, dict[str, dict[str, Any]]]:
         """(group, name, severity bucket, params per composed part) that re-create variant `index` of `part`."""
         if robot_init not in ROBOT_INIT_MODES:
-            raise ValueError(f"--robot-init must be one of {', '.join(ROBOT_INIT_MODES)}, got '{robot_init}'")
+            raise UsageError(f"--robot-init must be one of {', '.join(ROBOT_INIT_MODES)}, got '{robot_init}'")
         if prompt not in PROMPTS:
-            raise ValueError(f"--prompt must be one of {', '.join(PROMPTS)}, got '{prompt}'")
+            raise UsageError(f"--prompt must be one of {', '.join(PROMPTS)}, got '{prompt}'")
         v = self.variant(part, index)
         parts: dict[str, dict[str, Any]] = {}
         # Every LIBERO-plus scene gets its agentview from the formula (names without a view: the default, rounded).
@@ -217,32 +231,6 @@ def _variant_tasks(part: str, base_part: str) -> tuple[TaskInfo, ...]:
         b = bases[v.base_task]
         tasks.append(TaskInfo(part, v.index, v.name, b.instruction, b.goal, b.objects, b.fixtures))
     return tuple(tasks)
-
-
-def sample_variants(variants: Sequence[Variant], n: int, seed: int) -> list[Variant]:
-    """A deterministic sample of `n` variants stratified by suite and category (a function of n and seed).
-
-    Each (suite, category) stratum gets a share proportional to its size (largest remainders break ties); inside
-    a stratum the variants are taken in the order of a permutation seeded by (seed, suite, category).
-    """
-    if n < 1:
-        raise ValueError(f"--sample must be at least 1, got {n}")
-    strata: dict[tuple[str, str], list[Variant]] = {}
-    for v in variants:
-        strata.setdefault((v.part, v.category), []).append(v)
-    total = sum(len(s) for s in strata.values())
-    n = min(n, total)
-    quotas = {k: n * len(s) / total for k, s in strata.items()}
-    counts = {k: int(q) for k, q in quotas.items()}
-    order = sorted(strata, key=lambda k: (-(quotas[k] - counts[k]), k))
-    for k in order[: n - sum(counts.values())]:
-        counts[k] += 1
-    chosen: list[Variant] = []
-    for (part, category), members in strata.items():
-        rng = np.random.default_rng([seed, zlib.crc32(f"{part}/{category}".encode())])
-        picked = rng.permutation(len(members))[: counts[(part, category)]]
-        chosen.extend(members[i] for i in sorted(picked))
-    return sorted(chosen, key=lambda v: (v.part, v.index))
 
 
 LiberoPlusSpatial = LiberoPlusSuite(

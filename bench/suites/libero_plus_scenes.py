@@ -43,6 +43,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from tlcbench.bench.core.errors import UsageError
 from tlcbench.bench.suites.libero_plus_variants import (
     WHEEL,
     LiberoPlusDataError,
@@ -75,7 +76,7 @@ _ROOT_BASE = "BDDLBaseDomain"
 STYLED_TEXTURES = {"texplane": "floor", "tex-wall": "wall"}
 
 
-class MissingAssetsError(ValueError):
+class MissingAssetsError(UsageError):
     """A LIBERO-plus assets folder lacks a file the selected variants need (or none was given)."""
 
 

@@ -25,6 +25,7 @@ not the published ones) and the `_object_ood` / `with_*` suites (their files or 
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import cache, partial
 from pathlib import Path
@@ -32,9 +33,13 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from tlcbench.bench.core import vocab
+from tlcbench.bench.core.errors import UnknownNameError, UsageError
+from tlcbench.bench.engine.episodes import NO_PERTURBATION, EpisodeSpec, PerturbationSpec, RunSpec
 from tlcbench.bench.suites.libero import CAMERA_KEYS, LiberoTaskEnv
 from tlcbench.bench.suites.libero_tasks import bddl_task, quiet_imports, suite_tasks
-from tlcbench.policies.base import TaskInfo
+from tlcbench.bench.suites.protocol import BenchmarkOptions, Selection, check_categories, cli_flag
+from tlcbench.policies.base import PolicyIdentity, TaskInfo
 
 __all__ = [
     "BENCHMARK",
@@ -60,7 +65,7 @@ KINDS = {
 SWEEP_OFFSETS = (0.1, 0.2, 0.3, 0.4, 0.5)
 # LIBERO-PRO's step limits (its README's evaluation protocol); spatial differs from LeRobot's 280.
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
-N_INIT_STATES = 50
+N_INIT_STATES = vocab.N_INIT_STATES
 
 
 @dataclass(frozen=True)
@@ -174,6 +179,50 @@ class LiberoProSuite:
     benchmark: ClassVar[str] = BENCHMARK
     prompts: ClassVar[tuple[str, ...]] = PROMPTS
     categories: ClassVar[tuple[str, ...]] = CATEGORIES
+    default_episodes: ClassVar[int] = vocab.DEFAULT_EPISODES  # `--episodes 50` is LIBERO-PRO's protocol
+
+    def run_fields(
+        self, options: BenchmarkOptions, *, perturbed: bool, flag: Callable[[str], str] = cli_flag
+    ) -> dict[str, Any]:
+        """The RunSpec fields of LIBERO-PRO's options (a category filter, the prompt mode), checked."""
+        plus_only = [flag(k) for k in ("sample", "robot_init") if k in options.named()]
+        if plus_only:
+            raise UsageError(f"{', '.join(plus_only)} only apply to the official-variant suites (libero_plus_*)")
+        if perturbed:
+            raise UsageError(
+                f"suite '{self.name}' is LIBERO-PRO's, its episodes meet its own change: leave out {flag('perturb')} "
+                f"and {flag('grid')}"
+            )
+        prompt = options.prompt or "clean"
+        if prompt not in PROMPTS:
+            raise UnknownNameError(f"{flag('prompt')} mode", prompt, list(PROMPTS))
+        categories = check_categories(options.category, CATEGORIES) if options.category is not None else None
+        return {"categories": categories, "prompt": prompt}
+
+    def select(self, spec: RunSpec) -> Selection:
+        return Selection(spec.selected_tasks(self))
+
+    def plan(self, spec: RunSpec, policy: PolicyIdentity) -> list[EpisodeSpec]:
+        """Init states 0..episodes-1 of every selected task (of the selected categories), each paired with the
+        unperturbed episode of its base task at the same init state and step limit (`official.base_variant`: the
+        same env and policy seeds)."""
+        prompt = spec.prompt or "clean"
+        episodes = []
+        for task in spec.selected_tasks(self):
+            group, name, level, params = self.episode_perturbation(task.suite, task.task_id, prompt)
+            if spec.categories is not None and group not in spec.categories:
+                continue
+            base = self.base_task(task.suite, task.task_id)
+            max_steps = spec.step_limit(self, task.suite)
+            # The base task's unperturbed episode at the same step limit (the base suite's part has another).
+            paired = replace(spec, max_steps=max_steps)
+            for init_state in range(spec.episodes):
+                unperturbed = paired.episode(base, init_state, NO_PERTURBATION, self, policy)
+                fields = self.protocol_fields(task.suite, task.task_id, init_state, prompt)
+                fields |= {"max_steps": max_steps, "base_variant": unperturbed.variant}
+                perturbation = PerturbationSpec(group=group, name=name, level=level, params=params)
+                episodes.append(paired.episode(task, init_state, perturbation, self, policy, fields))
+        return episodes
 
     def tasks(self, part: str) -> tuple[TaskInfo, ...]:
         return pro_tasks(part)
@@ -208,7 +257,7 @@ class LiberoProSuite:
     ) -> tuple[str, str, int, dict[str, dict[str, Any]]]:
         """(group, name, level, params) of every episode of a task: its category and its instruction."""
         if prompt not in PROMPTS:
-            raise ValueError(f"--prompt must be one of {', '.join(PROMPTS)}, got '{prompt}'")
+            raise UsageError(f"--prompt must be one of {', '.join(PROMPTS)}, got '{prompt}'")
         info = pro_part(part)
         task = self.tasks(part)[task_id]
         instruction = self.filename_instruction(part, task_id) if prompt == "filename" else task.instruction

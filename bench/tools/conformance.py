@@ -24,13 +24,14 @@ from typing import Any
 
 import numpy as np
 
-from tlcbench.bench.registry import PERTURBATIONS, SUITES
+from tlcbench.bench.core.vocab import NOOP_ACTION
+from tlcbench.bench.engine.registry import PERTURBATIONS, SUITES
 from tlcbench.perturbations.base import InstructionEdit, ObservationEdit
 
 __all__ = ["VISUAL_GROUPS", "CheckResult", "check_perturbation"]
 
 VISUAL_GROUPS = ("camera", "light", "background", "noise")  # groups that may change pixels only
-NOOP = np.array([0, 0, 0, 0, 0, 0, -1.0])
+NOOP = np.array(NOOP_ACTION)
 EPISODE_SEED = 12345
 
 

@@ -56,7 +56,7 @@ def render_conditions(
     The perturbation parameters and the reset seed of a condition depend only on `seed` and its column, so every
     image size (and so every checkpoint) sees the same perturbed scene.
     """
-    from tlcbench.bench.perturbing import perturbed_reset
+    from tlcbench.bench.engine.perturbing import perturbed_reset
 
     env = suite.make_env(part, task_id, image_size=size)
     frames = []

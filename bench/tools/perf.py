@@ -25,13 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from tlcbench.bench.episodes import EpisodeSpec, RunSpec
-from tlcbench.bench.executors import WorkerSetup
-from tlcbench.bench.registry import SUITES
-from tlcbench.bench.rollout import run_episode
+from tlcbench.bench.core.record import has_outcome
+from tlcbench.bench.engine.episodes import EpisodeSpec, RunSpec
+from tlcbench.bench.engine.executors import WorkerSetup
+from tlcbench.bench.engine.registry import SUITES
+from tlcbench.bench.engine.rollout import run_episode
 from tlcbench.bench.suites.libero import CAMERA_KEYS, NOOP_ACTION, SETTLE_STEPS, LiberoTaskEnv, control_env, init_states
 from tlcbench.policies.base import PolicyIdentity, TaskInfo
-from tlcbench.reports.record_format import has_outcome
 
 __all__ = [
     "Comparison",
@@ -245,7 +245,7 @@ def lazy_vs_eager(setup: PerfSetup, policy: Any, label: str) -> Comparison:
 
 def tlcbench_vs_lerobot(setup: PerfSetup, name: str, checkpoint: Path) -> Comparison:
     """Episodes per hour of the same checkpoint on the same episodes: LeRobot's eval loop vs tlcbench's rollout."""
-    from tlcbench.bench.executors import build_policy
+    from tlcbench.bench.engine.registry import build_policy
     from tlcbench.bench.tools.perf_lerobot import lerobot_eval_episodes
 
     policy = build_policy(name, str(checkpoint))
@@ -317,7 +317,7 @@ def pool_rate(
     of a process pool of `workers`, 4 episodes a worker (a slot: `envs_per_worker` in lockstep count as many)."""
     import multiprocessing
 
-    from tlcbench.bench.executors import ProcessPoolExecutor
+    from tlcbench.bench.engine.executors import ProcessPoolExecutor
 
     slots = workers * worker_setup.envs_per_worker
     specs = setup.specs(identity, episodes=4 * slots)
@@ -362,8 +362,8 @@ def workers_scaling(setup: PerfSetup, name: str, checkpoint: Path | None, identi
 
 def observation_costs(frames: int, size: int) -> Iterator[tuple[str, int, float]]:
     """(perturbation, level, median ms per frame) of every observation perturbation, on a real rendered frame."""
-    from tlcbench.bench.perturbing import group_members
-    from tlcbench.bench.registry import PERTURBATIONS
+    from tlcbench.bench.engine.perturbing import group_members
+    from tlcbench.bench.engine.registry import PERTURBATIONS
     from tlcbench.perturbations.base import ObservationEdit
 
     env = LiberoTaskEnv("libero_spatial", 0, image_size=size)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from tlcbench.bench.registry import SUITES
+from tlcbench.bench.engine.registry import SUITES
 from tlcbench.bench.tools.perf import Comparison, PerfSetup
 from tlcbench.bench.tools.perf_plan import CannotBatchError, check_batches, timed_plan
 from tlcbench.policies.base import TaskInfo
@@ -33,6 +33,10 @@ class _ActionLog:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.policy, name)
+
+    @property
+    def batches(self) -> bool:  # declared: the harness checks capabilities on the class (policies.base)
+        return bool(self.policy.batches)
 
     def _log(self, seed: np.random.SeedSequence) -> list[np.ndarray]:
         return self.actions.setdefault(tuple(int(v) for v in seed.generate_state(4)), [])
@@ -86,7 +90,8 @@ def batch_scaling(
     its buffers new), so the rates are steady-state ones; the envs are closed after it, since every env holds its
     own compiled LIBERO scene (about 1 GB each here).
     """
-    from tlcbench.bench.executors import InProcessExecutor, Worker, build_policy
+    from tlcbench.bench.engine.executors import InProcessExecutor, Worker
+    from tlcbench.bench.engine.registry import build_policy
 
     policy = build_policy(name, str(checkpoint))
     if max(envs) > 1:

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from tlcbench.bench.core.errors import UsageError
 from tlcbench.policies.base import TaskInfo
 from tlcbench.policies.libero_contract import synthetic_observation
 from tlcbench.policies.tiny import INSTRUCTIONS
@@ -23,7 +24,7 @@ __all__ = ["CannotBatchError", "check_batches", "plan_device", "plan_seconds", "
 TASK = TaskInfo("libero_object", 0, "synthetic", INSTRUCTIONS[0])
 
 
-class CannotBatchError(ValueError):
+class CannotBatchError(UsageError):
     """The policy plans one episode at a time: there is no K above 1 to time."""
 
 

@@ -141,8 +141,8 @@ def vlaeval_serving(policy_type: str, checkpoint: Path, tries: int = 3) -> Itera
 
 def _worker_rate(setup: PerfSetup, policy: Any) -> float:
     """Episodes per hour of one in-process worker (its env built and reset first, untimed)."""
-    from tlcbench.bench.executors import InProcessExecutor, Worker
-    from tlcbench.bench.registry import SUITES
+    from tlcbench.bench.engine.executors import InProcessExecutor, Worker
+    from tlcbench.bench.engine.registry import SUITES
 
     specs = setup.specs(policy.identity)
     worker = Worker(policy, SUITES.get(setup.suite))
@@ -161,7 +161,7 @@ def _worker_rate(setup: PerfSetup, policy: Any) -> float:
 def _in_process_vs_served(setup: PerfSetup, name: str, checkpoint: Path, served: Any, client: Any) -> tuple:
     """Episodes per hour of one worker, repeats alternated: the policy in process, then behind the server the
     context manager `served` runs for the block, reached by `client(url)`."""
-    from tlcbench.bench.executors import build_policy
+    from tlcbench.bench.engine.registry import build_policy
 
     local = build_policy(name, str(checkpoint))
     try:
@@ -286,7 +286,8 @@ def serve_scaling(
     """`workers` simulator processes each with its own policy, against as many that share one server in each
     of `shared_settings`. The own-policy side is timed once a repeat, beside every shared one (their order
     reversed every other repeat; the inference threads' settings next to it either way)."""
-    from tlcbench.bench.executors import WorkerSetup, build_policy
+    from tlcbench.bench.engine.executors import WorkerSetup
+    from tlcbench.bench.engine.registry import build_policy
 
     local = build_policy(name, str(checkpoint))
     identity = local.identity

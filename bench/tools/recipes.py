@@ -21,6 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tlcbench.bench.core.errors import UsageError
+
 __all__ = [
     "RECIPES",
     "TRAINABLE",
@@ -55,7 +57,7 @@ MULTI_TASK_DIT_FAMILY = ("multi_task_dit", "tlc_dit")  # the LeRobot types that 
 TRAIN_RESUME = ("checkpoint", "restart")
 
 
-class RecipeError(ValueError):
+class RecipeError(UsageError):
     """A recipe that cannot run; the message is one line naming the file, the field and what would be valid."""
 
 
@@ -129,7 +131,7 @@ class EvalSpec:
     table2_tasks: str | None  # None: all tasks
     table3: Table3Spec | None
     official: OfficialSpec | None = None
-    protocol: str | None = None  # bench.protocols: the protocol its numbers used; None: `tlcbench run`'s default
+    protocol: str | None = None  # bench.core.protocols: the protocol its numbers used; None: `tlcbench run`'s default
 
 
 @dataclass(frozen=True)
@@ -323,7 +325,7 @@ def _read_official(table: _Table) -> OfficialSpec:
 
 
 def _protocol(table: _Table) -> str | None:
-    from tlcbench.bench.protocols import PROTOCOLS
+    from tlcbench.bench.core.protocols import PROTOCOLS
 
     name: str | None = table.get("protocol", str, None)
     if name is not None and name not in PROTOCOLS:
@@ -353,7 +355,7 @@ def _read_eval(table: _Table) -> EvalSpec:
 
 def _check_names(recipe: Recipe) -> None:
     """Suites, perturbations and the recording policy exist in the registries (plugins included)."""
-    from tlcbench.bench.registry import POLICIES, SUITES
+    from tlcbench.bench.engine.registry import POLICIES, SUITES
 
     where = recipe.source.name
     suites = list(recipe.evaluation.table2_suites)
@@ -371,7 +373,7 @@ def _check_names(recipe: Recipe) -> None:
     if official is not None:
         _check_official(where, official)
     if table3 is not None and table3.perturb is not None:
-        from tlcbench.bench.perturbing import parse_levels, resolve_selection
+        from tlcbench.bench.engine.perturbing import parse_levels, resolve_selection
 
         try:
             resolve_selection(table3.perturb)
@@ -382,7 +384,7 @@ def _check_names(recipe: Recipe) -> None:
 
 def official_variants_of(spec: OfficialSpec) -> tuple[int, ...]:
     """Indices, in the official list, of the variants of `spec.base_tasks` (RecipeError on a bad suite or id)."""
-    from tlcbench.bench.registry import SUITES
+    from tlcbench.bench.engine.registry import SUITES
     from tlcbench.bench.suites.libero_tasks import suite_tasks
 
     parts = ", ".join(n for n in SUITES.names() if n.startswith("libero_plus_"))

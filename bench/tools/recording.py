@@ -6,7 +6,7 @@ LeRobot's LIBERO datasets hold them, the 8-dim state, the 7-dim action, the task
 until the hand is commanded open: LIBERO reports success while the object is still held, and a policy trained on
 cut episodes never learns to let go::
 
-    plan = plan_run(RunRequest("scripted", None, "libero_object", tasks="0"), out, new_folder=True)
+    plan = plan_run(RunRequest(policy="scripted", suite="libero_object", tasks="0"), out, new_folder=True)
     write_dataset(plan.policy, plan.suite, plan.episodes, 224, out, videos=False)
 """
 
@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import numpy as np
 
-    from tlcbench.bench.episodes import EpisodeSpec
+    from tlcbench.bench.engine.episodes import EpisodeSpec
 
 __all__ = ["FPS", "RecordingSummary", "dataset_features", "write_dataset"]
 

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from tlcbench.bench.core.errors import TlcbenchError
 from tlcbench.bench.tools.recipes import MULTI_TASK_DIT_FAMILY, TRAINABLE, Recipe, RecipeError, official_variants_of
 
 if TYPE_CHECKING:
@@ -69,7 +70,7 @@ _LOG_STEP = re.compile(rb"step:(\d+)(K?) ")
 _PR_SET_PDEATHSIG = 1
 
 
-class StageError(RuntimeError):
+class StageError(TlcbenchError, RuntimeError):
     """A stage's process failed; the message names the stage, its exit code and the end of its log."""
 
 

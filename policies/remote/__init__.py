@@ -1,5 +1,5 @@
-"""Policies behind a server: a model evaluated over a wire, not loaded in this process (DESIGN.md, "Policies
-behind a server").
+"""Policies behind a server: a model evaluated over a wire, not loaded in this process (docs/architecture.md,
+"Where to add": a policy wire).
 
 Three things are kept apart: the wire (`openpi_wire`: openpi's msgpack array codec; `connection`: its lock-step
 websocket; `vlaeval_wire` and `vlaeval_link`: vla-eval's envelope, codec and HELLO), the observation profile

@@ -162,7 +162,7 @@ class OpenPIPolicy(RemoteEpisodes):
         so that observation needs its images. Answered for the observation the rollout is about to take."""
         return self._episode is None or self.episode_needs_frame(self._episode, step)
 
-    # -- Several episodes at once (bench.lockstep) --
+    # -- Several episodes at once (bench.engine.rollout) --
 
     def begin_episode(self, seed: np.random.SeedSequence, task: TaskInfo) -> RemoteEpisode:
         """A new episode on a free connection. A connection closed by an earlier fault is opened again (retrying

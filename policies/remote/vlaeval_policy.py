@@ -23,7 +23,7 @@ Faults: an `error` message (the server's predict raised) or a reply that can't b
 that stays; a broken link or a silent server is an infrastructure error (`RemotePolicyError`): the harness runs
 the episode again, and its reset reconnects, waiting about 15 s for a server that restarts.
 
-`--envs-per-worker K` (bench.lockstep): K connections, one vla-eval session per episode in progress, the K
+`--envs-per-worker K` (bench.engine.rollout): K connections, one vla-eval session per episode in progress, the K
 observations of a step sent before any action is read, so a server with `max_batch_size` > 1 can predict them
 together. `episode_end` (the steps acted; the outcome is the harness's, never sent) goes when lockstep ends an
 episode, or at the next reset and at close (the one-episode Policy protocol has no end hook); vla-eval's predict
@@ -148,7 +148,7 @@ class VlaEvalPolicy(RemoteEpisodes):
         """True: every observation goes to the server (it keeps the chunk), so every step carries its images."""
         return True
 
-    # -- Several episodes at once (bench.lockstep): one connection, one vla-eval session each --
+    # -- Several episodes at once (bench.engine.rollout): one connection, one vla-eval session each --
 
     def begin_episode(self, seed: np.random.SeedSequence, task: TaskInfo) -> VlaEvalEpisode:
         """A new episode on a free connection: one closed by an earlier fault is opened again (retrying for a

@@ -12,10 +12,10 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from tlcbench.bench.episodes import EpisodeSpec, RunSpec
-from tlcbench.bench.registry import SUITES
+from tlcbench.bench.core.record import TIMING_FIELDS
+from tlcbench.bench.engine.episodes import EpisodeSpec, RunSpec
+from tlcbench.bench.engine.registry import SUITES
 from tlcbench.policies.base import PolicyIdentity
-from tlcbench.reports.record_format import TIMING_FIELDS
 
 SUITE = "libero_object"
 # Before Ray starts: every listener on loopback, no usage report (shared/ENVIRONMENT.md, "Ray").

@@ -7,11 +7,11 @@ from typing import Any
 
 import numpy as np
 
-from tlcbench.bench.episodes import RunSpec
-from tlcbench.bench.executors import InProcessExecutor, Worker
-from tlcbench.bench.registry import SUITES
-from tlcbench.policies.base import TaskInfo
-from tlcbench.reports.record_format import TIMING_FIELDS
+from tlcbench.bench.core.record import TIMING_FIELDS
+from tlcbench.bench.engine.episodes import RunSpec
+from tlcbench.bench.engine.executors import InProcessExecutor, Worker
+from tlcbench.bench.engine.registry import SUITES
+from tlcbench.policies.base import EndsEpisodes, PerEpisodeFrames, TalksToServer, TaskInfo
 
 
 class ActionSpy:
@@ -24,6 +24,20 @@ class ActionSpy:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.policy, name)
+
+    # Capabilities are declared, not forwarded: the harness checks them on the class (policies.base protocols).
+    @property
+    def batches(self) -> bool:
+        return bool(self.policy.batches)
+
+    def episode_needs_frame(self, state: Any, step: int) -> bool:
+        if isinstance(self.policy, PerEpisodeFrames):
+            return self.policy.episode_needs_frame(state, step)
+        return self.policy.needs_frame(step)
+
+    def end_episode(self, state: Any) -> None:
+        if isinstance(self.policy, EndsEpisodes):
+            self.policy.end_episode(state)
 
     def reset(self, seed: np.random.SeedSequence, task: TaskInfo) -> None:
         self._seed = (seed.entropy, seed.spawn_key)
@@ -46,12 +60,23 @@ class ActionSpy:
         return actions
 
 
+class ServedActionSpy(ActionSpy):
+    """The spy of a policy behind a server: it says which server, as the policy does (`TalksToServer`)."""
+
+    @property
+    def server(self) -> Any:
+        return self.policy.server
+
+    def server_time(self, episode: Any = None) -> tuple[float, int]:
+        return self.policy.server_time(episode)
+
+
 def noted_episodes(
     policy: Any, k: int = 1, episodes: int = 2, steps: int = 10, image_size: int | None = None
 ) -> tuple[list[dict], dict[tuple, list[np.ndarray]]]:
     """Episodes of one LIBERO task (one env per slot); 10 steps are two plans of the tiny policy. `image_size`: the
     rendered side (default: the protocol's, as `tlcbench run` renders without --image-size)."""
-    spy = ActionSpy(policy)
+    spy = ServedActionSpy(policy) if isinstance(policy, TalksToServer) else ActionSpy(policy)
     suite = SUITES.get("libero_object")
     spec = RunSpec(policy=policy.identity.name, checkpoint=None, suite="libero_object", tasks={"libero_object": (0,)},
                    episodes=episodes, max_steps=steps, image_size=image_size)  # fmt: skip

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from skimage.metrics import structural_similarity
 
-from tlcbench.bench.change import image_change, paired_unperturbed, ssim
-from tlcbench.bench.episodes import RunSpec
-from tlcbench.bench.executors import Worker
-from tlcbench.bench.registry import SUITES
+from tlcbench.bench.engine.change import image_change, paired_unperturbed, ssim
+from tlcbench.bench.engine.episodes import RunSpec
+from tlcbench.bench.engine.executors import Worker
+from tlcbench.bench.engine.registry import SUITES
 from tlcbench.policies.baselines import ZeroPolicy
 
 SIZE = 64

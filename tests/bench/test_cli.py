@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from cli_helpers import ENV, TLCBENCH, run_tlcbench
 
-from tlcbench.reports.record_format import RECORD_FIELDS
+from tlcbench.bench.core.record import RECORD_FIELDS
 
 pytestmark = pytest.mark.slow
 

@@ -10,8 +10,8 @@ import pytest
 from cli_helpers import TLCBENCH
 from test_plugins import _install
 
-from tlcbench.bench.perturbing import group_members
-from tlcbench.bench.registry import PERTURBATIONS, SUITES
+from tlcbench.bench.engine.perturbing import group_members
+from tlcbench.bench.engine.registry import PERTURBATIONS, SUITES
 from tlcbench.bench.tools.conformance import check_perturbation
 from tlcbench.perturbations.base import ObservationEdit
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from cli_helpers import ENV, TLCBENCH, error_line, small_filesystem
 
-from tlcbench.reports.record_format import MEDIA_MISSING, TIMING_FIELDS, frame_path, video_path
+from tlcbench.bench.core.record import MEDIA_MISSING, TIMING_FIELDS, frame_path, video_path
 
 pytestmark = pytest.mark.slow
 

@@ -10,8 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from tlcbench.bench.episodes import EpisodeSpec, PerturbationSpec, RunSpec
-from tlcbench.bench.registry import SUITES
+from tlcbench.bench.engine.episodes import EpisodeSpec, PerturbationSpec, RunSpec
+from tlcbench.bench.engine.registry import SUITES
 from tlcbench.policies.base import PolicyIdentity
 
 ZERO = PolicyIdentity("zero")
@@ -45,7 +45,7 @@ def run_spec(**changes: object) -> RunSpec:
 
 IN_ANOTHER_PROCESS = """
 import json, sys
-from tlcbench.bench.episodes import EpisodeSpec, PerturbationSpec
+from tlcbench.bench.engine.episodes import EpisodeSpec, PerturbationSpec
 from tlcbench.policies.base import PolicyIdentity
 e = EpisodeSpec(**json.loads(sys.argv[1]), perturbation=PerturbationSpec(), policy=PolicyIdentity("zero"))
 print(json.dumps([e.key, e.variant, e.env_seed()]))

@@ -10,11 +10,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tlcbench.bench.episodes import EpisodeSpec, RunSpec
-from tlcbench.bench.executors import InProcessExecutor, ProcessPoolExecutor, Worker, WorkerSetup
-from tlcbench.bench.registry import SUITES
+from tlcbench.bench.core.record import TIMING_FIELDS
+from tlcbench.bench.engine.episodes import EpisodeSpec, RunSpec
+from tlcbench.bench.engine.executors import InProcessExecutor, ProcessPoolExecutor, Worker, WorkerSetup
+from tlcbench.bench.engine.registry import SUITES
 from tlcbench.policies.baselines import RandomPolicy
-from tlcbench.reports.record_format import TIMING_FIELDS
 
 pytestmark = pytest.mark.slow
 

@@ -10,7 +10,7 @@ import pytest
 from cli_helpers import run_tlcbench
 from gymnasium.utils.env_checker import check_env
 
-import tlcbench.bench.gym_ids
+import tlcbench.bench.integrations.gym_ids
 from tlcbench.bench.suites.libero_tasks import suite_tasks
 from tlcbench.perturbations.camera import CameraPose
 
@@ -18,7 +18,7 @@ pytestmark = pytest.mark.slow
 
 
 def test_ids_cover_every_task_and_images_come_every_step() -> None:
-    assert len(tlcbench.bench.gym_ids.ENV_IDS) == 130 and "tlcbench/Libero90-89-v0" in gym.registry
+    assert len(tlcbench.bench.integrations.gym_ids.ENV_IDS) == 130 and "tlcbench/Libero90-89-v0" in gym.registry
     env = gym.make("tlcbench/LiberoObject-3-v0", image_size=64)
     try:
         obs, info = env.reset(seed=0)

@@ -8,9 +8,9 @@ from typing import Any
 import pytest
 import torch
 
-from tlcbench.bench.episodes import RunSpec
-from tlcbench.bench.registry import POLICIES, SUITES
-from tlcbench.bench.rollout import run_episode
+from tlcbench.bench.engine.episodes import RunSpec
+from tlcbench.bench.engine.registry import POLICIES, SUITES
+from tlcbench.bench.engine.rollout import run_episode
 from tlcbench.bench.suites.libero import LiberoTaskEnv
 from tlcbench.policies.tiny import TinyEncoders, tiny_settings, without_adaln_zero
 

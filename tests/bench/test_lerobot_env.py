@@ -23,9 +23,9 @@ import pytest
 from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
-from tlcbench.bench.cli.planning import RunRequest, plan_run
-from tlcbench.bench.lerobot_env import TlcbenchEnvConfig, scene_start
-from tlcbench.bench.rollout import EpisodeRun
+from tlcbench.bench.engine.plan import RunRequest, plan_run
+from tlcbench.bench.engine.rollout import EpisodeRun
+from tlcbench.bench.integrations.lerobot_env import TlcbenchEnvConfig, scene_start
 from tlcbench.policies.tiny import TinyEncoders, save_untrained
 
 LEROBOT_EVAL = str(Path(sys.executable).parent / "lerobot-eval")
@@ -85,15 +85,15 @@ assert not heavy, f'importing the plugins loaded {heavy}'
 def test_the_env_config_plans_the_episodes_tlcbench_run_plans(
     options: dict[str, Any], request_options: dict[str, Any], tmp_path: Path
 ) -> None:
-    from tlcbench.bench.cli.planning import OfficialOptions
+    from tlcbench.bench.suites.protocol import BenchmarkOptions
 
     planned = TlcbenchEnvConfig(**options).plan()
     names = ("category", "sample", "robot_init", "prompt")
     official = {k: request_options.pop(k) for k in names if k in request_options}
     plus = options["suite"].startswith("libero_plus")
     episodes = 1 if plus else 50
-    request = RunRequest("zero", None, options["suite"], episodes=episodes, official=OfficialOptions(**official),
-                         **request_options)  # fmt: skip
+    request = RunRequest(policy="zero", suite=options["suite"], episodes=episodes,
+                         benchmark=BenchmarkOptions(**official), **request_options)  # fmt: skip
     ours = plan_run(request, tmp_path / "run").episodes
     theirs = [episode for tasks in planned.values() for episodes in tasks.values() for episode in episodes]
     # The same episodes (variants), and per task in tlcbench run's order; tasks as lerobot-eval iterates them.
@@ -104,7 +104,7 @@ def test_the_env_config_plans_the_episodes_tlcbench_run_plans(
 
 
 def test_options_of_another_benchmark_are_refused_by_their_env_flag() -> None:
-    with pytest.raises(ValueError, match=r"--env\.category only apply to the official-variant suites"):
+    with pytest.raises(ValueError, match=r"--env\.category only apply to the benchmark suites"):
         TlcbenchEnvConfig(suite="libero_spatial", category="camera").plan()
     with pytest.raises(ValueError, match=r"--env\.sample, --env\.robot_init only apply"):
         TlcbenchEnvConfig(suite="libero_goal_swap", sample=3, robot_init="held").plan()

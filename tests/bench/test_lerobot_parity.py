@@ -30,8 +30,8 @@ import numpy as np
 import pytest
 import torch
 
-from tlcbench.bench.cli.planning import RunPlan, RunRequest, plan_run
-from tlcbench.bench.executors import InProcessExecutor, Worker
+from tlcbench.bench.engine.executors import InProcessExecutor, Worker
+from tlcbench.bench.engine.plan import RunPlan, RunRequest, plan_run
 from tlcbench.bench.tools.perf_lerobot import lerobot_eval_episodes
 from tlcbench.policies.batching import episode_noise
 from tlcbench.policies.lerobot_checkpoint import default_device
@@ -144,8 +144,8 @@ class TlcbenchRun:
 def _run_tlcbench(name: str, checkpoint: Path, image_size: int, out: Path) -> TlcbenchRun:
     """`tlcbench run --policy NAME --checkpoint C --suite S --tasks T --episodes 2 --max-steps N` in one worker."""
     request = RunRequest(
-        name, str(checkpoint), SUITE, tasks=str(TASK_ID), episodes=EPISODES, max_steps=MAX_STEPS,
-        image_size=image_size, seed=SEED,
+        policy=name, checkpoint=str(checkpoint), suite=SUITE, tasks=str(TASK_ID), episodes=EPISODES,
+        max_steps=MAX_STEPS, image_size=image_size, seed=SEED,
     )  # fmt: skip
     plan: RunPlan = plan_run(request, out, new_folder=True)
     adapter: Any = plan.policy
@@ -263,8 +263,8 @@ def _differences(ours: Trace, theirs: Trace, needs_frame: Callable[[int], bool])
                 found.append(f"episode {k} step {t}: keys {sorted(set(batch) ^ set(their_batch))} on one side only")
             for key in sorted(set(batch) & set(their_batch)):
                 if key in IMAGE_KEYS and not needs_frame(t):
-                    # tlcbench renders only the frames a plan reads (bench/rollout.py); at this step the policy is
-                    # handed the last rendered frame, which only fills an observation slot dropped before the next
+                    # tlcbench renders only the frames a plan reads (bench/engine/rollout.py); at this step the policy
+                    # is handed the last rendered frame, which only fills an observation slot dropped before the next
                     # plan (LeRobotPolicy refuses to plan from such a frame), so the actions below still compare.
                     continue
                 x, y = batch[key], their_batch[key]

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from cli_helpers import run_tlcbench
 
-from tlcbench.bench.registry import PERTURBATIONS, SUITES
+from tlcbench.bench.engine.registry import PERTURBATIONS, SUITES
 from tlcbench.bench.suites.libero_plus_assets import ASSETS_OPTION, check_assets, runnable
 from tlcbench.bench.suites.libero_plus_scenes import STYLE_ALIAS, MissingAssetsError, problem_scene, variant_scene
 from tlcbench.bench.suites.libero_plus_variants import load_pruned_init, official_variants

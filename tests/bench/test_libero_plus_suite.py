@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from cli_helpers import run_tlcbench
 
-from tlcbench.bench.episodes import RunSpec
-from tlcbench.bench.official import select_variants
-from tlcbench.bench.perturbing import episode_params, wrap
-from tlcbench.bench.registry import SUITES
+from tlcbench.bench.engine.episodes import RunSpec
+from tlcbench.bench.engine.perturbing import episode_params, wrap
+from tlcbench.bench.engine.registry import SUITES
 from tlcbench.bench.suites.libero import LiberoTaskEnv
+from tlcbench.bench.suites.libero_plus_plan import select_variants
 from tlcbench.bench.suites.libero_plus_variants import load_pruned_init
 from tlcbench.policies.base import PolicyIdentity
 
@@ -190,7 +190,7 @@ def test_scripted_expert_outcome_unchanged_by_camera_noise_language(tmp_path: Pa
     [
         (["--suite", PART, "--tasks", "2402"], "out of range for libero_plus_spatial: valid 0..2401"),
         (["--suite", PART, "--category", "lighting"], "unknown category 'lighting'"),
-        (["--suite", "libero_spatial", "--category", "camera"], "only apply to the official-variant suites"),
+        (["--suite", "libero_spatial", "--category", "camera"], "only apply to the benchmark suites"),
         (["--suite", PART, "--episodes", "3"], "one episode each"),
         (["--suite", PART, "--robot-init", "hold"], "valid: held, official"),
         (["--suite", PART, "--perturb", "camera"], "leave out --perturb"),

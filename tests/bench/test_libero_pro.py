@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from cli_helpers import run_tlcbench
 
-from tlcbench.bench.registry import SUITES
+from tlcbench.bench.engine.registry import SUITES
 from tlcbench.bench.suites.libero_pro import PART_NAMES, load_init_states
 
 NOOP = np.array([0, 0, 0, 0, 0, 0, -1.0])

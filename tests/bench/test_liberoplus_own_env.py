@@ -31,10 +31,10 @@ import numpy as np
 import pytest
 from cli_helpers import built_environment
 
-from tlcbench.bench.episodes import EpisodeSpec, RunSpec
-from tlcbench.bench.perturbing import episode_params, wrap
-from tlcbench.bench.registry import SUITES
-from tlcbench.bench.rollout import EpisodeRun
+from tlcbench.bench.engine.episodes import EpisodeSpec, RunSpec
+from tlcbench.bench.engine.perturbing import episode_params, wrap
+from tlcbench.bench.engine.registry import SUITES
+from tlcbench.bench.engine.rollout import EpisodeRun
 from tlcbench.bench.suites.libero import NOOP_ACTION, SETTLE_STEPS, LiberoTaskEnv
 from tlcbench.bench.suites.libero_plus_variants import Variant
 from tlcbench.perturbations.liberoplus_noise import corrupt

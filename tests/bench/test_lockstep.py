@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 from cli_helpers import run_tlcbench
 
-from tlcbench.bench.episodes import RunSpec
-from tlcbench.bench.executors import InProcessExecutor, Worker
-from tlcbench.bench.faults import RetryingExecutor, is_infrastructure_error
-from tlcbench.bench.registry import POLICIES, SUITES
+from tlcbench.bench.core.record import TIMING_FIELDS
+from tlcbench.bench.engine.episodes import RunSpec
+from tlcbench.bench.engine.executors import InProcessExecutor, Worker
+from tlcbench.bench.engine.faults import RetryingExecutor, is_infrastructure_error
+from tlcbench.bench.engine.registry import POLICIES, SUITES
 from tlcbench.bench.suites.libero import NOOP_ACTION
 from tlcbench.policies.tiny import TinyEncoders, save_untrained, tiny_settings, without_adaln_zero
-from tlcbench.reports.record_format import TIMING_FIELDS
 
 STEPS = 20
 CHUNKING = {
@@ -102,6 +102,10 @@ class _NaNForOne:
     def __getattr__(self, name: str) -> Any:
         return getattr(self.policy, name)
 
+    @property
+    def batches(self) -> bool:  # declared: the harness checks capabilities on the class (BatchPolicy)
+        return bool(self.policy.batches)
+
     def begin_episode(self, seed: Any, task: Any) -> Any:
         state = self.policy.begin_episode(seed, task)
         self.begun.append(state)
@@ -131,6 +135,16 @@ class _FrameFault:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.policy, name)
+
+    @property
+    def batches(self) -> bool:  # declared: the harness checks capabilities on the class (BatchPolicy)
+        return bool(self.policy.batches)
+
+    def begin_episode(self, seed: Any, task: Any) -> Any:
+        return self.policy.begin_episode(seed, task)
+
+    def act_batch(self, states: list, observations: list, instructions: list) -> list[np.ndarray]:
+        return self.policy.act_batch(states, observations, instructions)
 
     def needs_frame(self, step: int) -> bool:
         if step == self.step:
@@ -209,6 +223,13 @@ class _Spied:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.policy, name)
+
+    @property
+    def batches(self) -> bool:  # declared: the harness checks capabilities on the class (BatchPolicy)
+        return bool(self.policy.batches)
+
+    def begin_episode(self, seed: Any, task: Any) -> Any:
+        return self.policy.begin_episode(seed, task)
 
     def reset(self, seed: Any, task: Any) -> None:
         self._state = self.begin_episode(seed, task)

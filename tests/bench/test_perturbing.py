@@ -7,8 +7,8 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from tlcbench.bench.episodes import RunSpec
-from tlcbench.bench.perturbing import (
+from tlcbench.bench.engine.episodes import RunSpec
+from tlcbench.bench.engine.perturbing import (
     GROUP_ORDER,
     draw_params,
     group_members,
@@ -16,7 +16,7 @@ from tlcbench.bench.perturbing import (
     plus_grid,
     resolve_selection,
 )
-from tlcbench.bench.registry import SUITES, UnknownNameError
+from tlcbench.bench.engine.registry import SUITES, UnknownNameError
 from tlcbench.policies.base import PolicyIdentity
 
 

@@ -1,4 +1,4 @@
-"""Protocols (bench/protocols.py): a run follows its benchmark's published protocol unless told otherwise, every
+"""Protocols (bench/core/protocols.py): a run follows its benchmark's published protocol unless told otherwise, every
 record and manifest names it, and a run folder made before protocols existed still resumes.
 
 What a user relies on: with no option, LIBERO episodes render at 256 and stop at openpi's limits (libero_spatial
@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 from cli_helpers import error_line, run_tlcbench, stored_records
 
-from tlcbench.bench.episodes import RunSpec
-from tlcbench.bench.protocols import PROTOCOLS, UnknownProtocolError
-from tlcbench.bench.registry import SUITES
+from tlcbench.bench.core.protocols import PROTOCOLS, UnknownProtocolError
+from tlcbench.bench.engine.episodes import RunSpec
+from tlcbench.bench.engine.registry import SUITES
 from tlcbench.policies.base import PolicyIdentity
 
 SCRIPTED = PolicyIdentity("scripted", None, "scripted-v1")

@@ -30,12 +30,12 @@ from ray_helpers import (
     fault_policy,
 )
 
-from tlcbench.bench import ray_executor
-from tlcbench.bench.episodes import RunSpec
-from tlcbench.bench.executors import InProcessExecutor, Worker, WorkerSetup
-from tlcbench.bench.faults import RetryingExecutor
-from tlcbench.bench.ray_executor import RayExecutor
-from tlcbench.bench.registry import POLICIES, SUITES
+from tlcbench.bench.engine import ray_executor
+from tlcbench.bench.engine.episodes import RunSpec
+from tlcbench.bench.engine.executors import InProcessExecutor, Worker, WorkerSetup
+from tlcbench.bench.engine.faults import RetryingExecutor
+from tlcbench.bench.engine.ray_executor import RayExecutor
+from tlcbench.bench.engine.registry import POLICIES, SUITES
 from tlcbench.bench.tools.perf_serve import VLAEVAL_BRIDGE_PROFILE, serving, vlaeval_serving
 from tlcbench.policies.baselines import RandomPolicy
 from tlcbench.policies.tiny import TinyEncoders, save_untrained

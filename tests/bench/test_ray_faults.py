@@ -17,10 +17,10 @@ import pytest
 from cli_helpers import install_fault_plugin
 from ray_helpers import RAY_ENV, SUITE, Observed, by_key, episodes, fault_policy
 
-from tlcbench.bench.executors import InProcessExecutor, Worker, WorkerSetup
-from tlcbench.bench.faults import RetryingExecutor
-from tlcbench.bench.ray_executor import RayExecutor
-from tlcbench.bench.registry import SUITES
+from tlcbench.bench.engine.executors import InProcessExecutor, Worker, WorkerSetup
+from tlcbench.bench.engine.faults import RetryingExecutor
+from tlcbench.bench.engine.ray_executor import RayExecutor
+from tlcbench.bench.engine.registry import SUITES
 
 pytestmark = pytest.mark.slow
 

@@ -27,10 +27,10 @@ import numpy as np
 import pytest
 from cli_helpers import built_environment
 
-from tlcbench.bench.episodes import RunSpec
-from tlcbench.bench.protocols import DEFAULT_PROTOCOL, PROTOCOLS
-from tlcbench.bench.registry import SUITES
-from tlcbench.bench.rollout import EpisodeRun
+from tlcbench.bench.core.protocols import DEFAULT_PROTOCOL, PROTOCOLS
+from tlcbench.bench.engine.episodes import RunSpec
+from tlcbench.bench.engine.registry import SUITES
+from tlcbench.bench.engine.rollout import EpisodeRun
 from tlcbench.policies.base import PolicyIdentity
 
 ROOT = Path(__file__).parents[2]

@@ -31,7 +31,7 @@ import pytest
 from cli_helpers import ENV, built_environment, error_line, run_tlcbench, stored_records
 from served_helpers import noted_episodes, outcome
 
-from tlcbench.bench.registry import POLICIES
+from tlcbench.bench.engine.registry import POLICIES
 from tlcbench.bench.tools.perf_serve import VLAEVAL_BRIDGE_PROFILE, vlaeval_serving
 from tlcbench.policies.base import PolicyUnavailableError, TaskInfo
 from tlcbench.policies.libero_contract import synthetic_observation

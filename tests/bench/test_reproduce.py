@@ -79,7 +79,7 @@ def test_the_quick_recipe_trains_act_from_scratch_and_renders_as_it_recorded(tmp
     assert table3[table3.index("--levels") + 1] == "1,3,5" and table3[table3.index("--episodes") + 1] == "10"
     # Beside the grid: LIBERO-plus's own variants of task 0, by their index in the official list.
     assert stages[4].table == "official" and official[official.index("--suite") + 1] == "libero_plus_object"
-    from tlcbench.bench.registry import SUITES
+    from tlcbench.bench.engine.registry import SUITES
 
     variants = SUITES.get("libero_plus_object").variants("libero_plus_object")
     indices = [int(i) for i in official[official.index("--tasks") + 1].split(",")]

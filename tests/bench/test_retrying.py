@@ -7,10 +7,11 @@ from typing import Any
 
 import pytest
 
-from tlcbench.bench.episodes import EpisodeSpec, RunSpec
-from tlcbench.bench.faults import POLICY_ERROR_PREFIX, RetryingExecutor, is_infrastructure_error
-from tlcbench.bench.registry import SUITES
-from tlcbench.bench.rollout import error_record
+from tlcbench.bench.core.record import error_kind_of
+from tlcbench.bench.engine.episodes import EpisodeSpec, RunSpec
+from tlcbench.bench.engine.faults import RetryingExecutor, is_infrastructure_error
+from tlcbench.bench.engine.records import error_record
+from tlcbench.bench.engine.registry import SUITES
 from tlcbench.policies.base import PolicyIdentity
 
 SUITE = "libero_object"
@@ -31,9 +32,12 @@ class ScriptedFaults:
             if kind == "ok":
                 yield {**error_record(spec, "x"), "status": "ok", "error": None}
             else:
-                yield error_record(spec, f"{POLICY_ERROR_PREFIX}boom" if kind == "policy" else "EnvError: boom")
+                yield error_record(spec, "boom", "policy") if kind == "policy" else error_record(spec, "EnvError: boom")
 
     def request_stop(self) -> None:
+        pass
+
+    def request_drain(self) -> None:
         pass
 
     def close(self) -> None:
@@ -56,3 +60,19 @@ def test_only_infrastructure_errors_are_retried_at_most_retries_times(retries: i
     assert (records[3]["status"], records[3]["retries"]) == ("ok", 0)
     assert not is_infrastructure_error(records[3]) and not is_infrastructure_error(records[2])
     assert is_infrastructure_error(records[1])
+
+
+def test_the_kind_of_an_error_is_its_record_field_and_old_records_are_read_by_their_prefix() -> None:
+    spec = specs(1)[0]
+    policy = error_record(spec, "ValueError: boom", "policy")
+    assert (policy["error_kind"], policy["error"]) == ("policy", "policy: ValueError: boom")
+    # The field decides, not the message: a reworded message retries as before.
+    assert not is_infrastructure_error({**policy, "error": "ValueError: reworded"})
+    assert is_infrastructure_error(error_record(spec, "policy: looks like one, is not", "infra"))
+    # Records written before the field existed: their prefix said it.
+    old = {k: v for k, v in policy.items() if k != "error_kind"}
+    assert error_kind_of(old) == "policy" and not is_infrastructure_error(old)
+    assert error_kind_of({**old, "error": "timeout: the episode ran over --episode-timeout 5 s"}) == "timeout"
+    assert error_kind_of({**old, "error": "out of memory: MemoryError: "}) == "oom"
+    assert error_kind_of({**old, "error": "RuntimeError: the worker process died"}) == "infra"
+    assert error_kind_of({**old, "status": "ok", "error": None}) is None

@@ -8,11 +8,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tlcbench.bench.episodes import RunSpec
-from tlcbench.bench.registry import SUITES
-from tlcbench.bench.rollout import run_episode
+from tlcbench.bench.core.record import RECORD_FIELDS
+from tlcbench.bench.engine.episodes import RunSpec
+from tlcbench.bench.engine.registry import SUITES
+from tlcbench.bench.engine.rollout import run_episode
 from tlcbench.policies.baselines import ZeroPolicy
-from tlcbench.reports.record_format import RECORD_FIELDS
 
 pytestmark = pytest.mark.slow
 
@@ -72,10 +72,11 @@ def test_a_zero_policy_runs_to_the_step_limit_and_fills_every_field(env, suite, 
 
 def test_a_nan_action_is_a_harness_error_not_a_failure(env, suite, spec) -> None:
     record = run_episode(env, NaNPolicy(), spec, suite.tasks("libero_object")[0])
-    assert (record["status"], record["error"], record["success"]) == ("error", "non-finite action", False)
+    assert (record["status"], record["error"], record["success"]) == ("error", "policy: non-finite action", False)
+    assert record["error_kind"] == "policy"  # the policy's own fault: never run again
     assert record["steps"] == 2  # the NaN action never reached the simulator
 
 
 def test_a_policy_exception_is_recorded_with_its_type(env, suite, spec) -> None:
     record = run_episode(env, CrashingPolicy(), spec, suite.tasks("libero_object")[0])
-    assert (record["status"], record["error"], record["success"]) == ("error", "RuntimeError: boom", False)
+    assert (record["status"], record["error"], record["success"]) == ("error", "policy: RuntimeError: boom", False)

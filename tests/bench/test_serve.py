@@ -29,7 +29,7 @@ from served_helpers import noted_episodes, outcome
 from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
-from tlcbench.bench.registry import POLICIES
+from tlcbench.bench.engine.registry import POLICIES
 from tlcbench.bench.serving.model import ServedModel
 from tlcbench.bench.serving.server import PolicyServer
 from tlcbench.policies.base import TaskInfo

@@ -10,11 +10,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tlcbench.bench.driver import build_manifest, run_identity
-from tlcbench.bench.episodes import NO_PERTURBATION, EpisodeSpec, RunSpec
-from tlcbench.bench.executors import InProcessExecutor, Worker
-from tlcbench.bench.faults import RetryingExecutor
-from tlcbench.bench.rollout import run_episode
+from tlcbench.bench.engine.driver import build_manifest, run_identity
+from tlcbench.bench.engine.episodes import NO_PERTURBATION, EpisodeSpec, RunSpec
+from tlcbench.bench.engine.executors import InProcessExecutor, Worker
+from tlcbench.bench.engine.faults import RetryingExecutor
+from tlcbench.bench.engine.rollout import run_episode
 from tlcbench.policies.base import PolicyIdentity, ServedPolicy, ServerInfo, TaskInfo
 from tlcbench.policies.remote import RemotePolicyError, ReplyError, ServerError
 

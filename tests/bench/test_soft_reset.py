@@ -8,10 +8,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tlcbench.bench.episodes import RunSpec
-from tlcbench.bench.executors import Worker
-from tlcbench.bench.perturbing import draw_params, wrap
-from tlcbench.bench.registry import SUITES
+from tlcbench.bench.engine.episodes import RunSpec
+from tlcbench.bench.engine.executors import Worker
+from tlcbench.bench.engine.perturbing import draw_params, wrap
+from tlcbench.bench.engine.registry import SUITES
 from tlcbench.bench.suites.libero import LiberoTaskEnv
 from tlcbench.bench.suites.model_snapshot import ModelSnapshot
 from tlcbench.perturbations.base import SceneEdit

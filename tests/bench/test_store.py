@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from cli_helpers import small_filesystem
 
-from tlcbench.bench.store import (
+from tlcbench.bench.engine.store import (
     DAMAGED_FILE,
     FolderBusyError,
     ResultStore,
@@ -177,7 +177,7 @@ def test_a_second_writer_on_the_same_folder_is_refused_also_through_another_path
 
 def test_the_lock_of_a_killed_run_does_not_block_a_resume(tmp_path: Path) -> None:
     holder = (
-        "from tlcbench.bench.store import ResultStore; import sys, time\n"
+        "from tlcbench.bench.engine.store import ResultStore; import sys, time\n"
         "s = ResultStore(sys.argv[1]); s.open({'spec': {'x': 1}}); print('held', flush=True); time.sleep(60)"
     )
     process = subprocess.Popen([sys.executable, "-c", holder, str(tmp_path)], stdout=subprocess.PIPE, text=True)

@@ -7,7 +7,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from tlcbench.bench.registry import SUITES, UnknownNameError
+from tlcbench.bench.engine.registry import SUITES, UnknownNameError
 from tlcbench.bench.suites.libero import MAX_STEPS, LiberoTaskEnv, SimulationUnstableError, suite_tasks
 from tlcbench.perturbations.scene import Scene
 

@@ -10,7 +10,7 @@ import numpy as np
 from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
-from tlcbench.bench.videos import EpisodeFilm, decode_video
+from tlcbench.bench.engine.videos import EpisodeFilm, decode_video
 from tlcbench.reports.records import frame_path, video_path
 
 RUN = ["run", "--policy", "scripted", "--suite", "libero_object", "--tasks", "0", "--episodes", "1"]

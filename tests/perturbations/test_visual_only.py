@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tlcbench.bench.episodes import EpisodeSpec, PerturbationSpec, RunSpec
-from tlcbench.bench.registry import SUITES
-from tlcbench.bench.rollout import run_episode
+from tlcbench.bench.engine.episodes import EpisodeSpec, PerturbationSpec, RunSpec
+from tlcbench.bench.engine.registry import SUITES
+from tlcbench.bench.engine.rollout import run_episode
 from tlcbench.bench.suites.libero import LiberoTaskEnv
 from tlcbench.policies.scripted import ScriptedExpert
 
@@ -41,7 +41,7 @@ def expert_run():
     def run(name: str | None) -> tuple[dict, np.ndarray]:
         ep = episode
         if name is not None:
-            from tlcbench.bench.registry import PERTURBATIONS
+            from tlcbench.bench.engine.registry import PERTURBATIONS
 
             group = PERTURBATIONS.get(name).group
             ep = _PairedSeeds(**{**episode.__dict__, "perturbation": PerturbationSpec(group, name, 5, 0)})

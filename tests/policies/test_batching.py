@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from tlcbench.bench.registry import POLICIES
+from tlcbench.bench.engine.registry import POLICIES
 from tlcbench.policies.base import TaskInfo
 from tlcbench.policies.batching import episode_noise, per_episode_calls, transposed_products
 from tlcbench.policies.libero_contract import synthetic_observation

@@ -11,8 +11,7 @@ import pytest
 import torch
 from tiny_models import fake_observation
 
-from tlcbench.bench.executors import build_policy
-from tlcbench.bench.registry import POLICIES
+from tlcbench.bench.engine.registry import POLICIES, build_policy
 from tlcbench.policies.base import TaskInfo
 from tlcbench.policies.lerobot_adapter import CheckpointError, LeRobotPolicy
 from tlcbench.policies.libero_contract import frame_needed, libero_to_lerobot

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from tlcbench.bench.registry import POLICIES
+from tlcbench.bench.engine.registry import POLICIES
 from tlcbench.policies.base import TaskInfo
 from tlcbench.policies.libero_contract import synthetic_observation
 from tlcbench.policies.tiny import INSTRUCTIONS, TinyEncoders, tiny_settings, without_adaln_zero

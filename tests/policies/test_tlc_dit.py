@@ -11,7 +11,7 @@ from tiny_models import fake_observation
 from typer.testing import CliRunner
 
 from tlcbench.bench.cli import app
-from tlcbench.bench.registry import POLICIES
+from tlcbench.bench.engine.registry import POLICIES
 from tlcbench.policies.base import TaskInfo
 from tlcbench.policies.tiny import IMAGE_SIZE, TinyEncoders, tiny_settings
 from tlcbench.policies.tlc_dit import ABLATIONS, TLCDiTConfig, TLCDiTPolicy

@@ -14,10 +14,10 @@ from PIL import Image
 from test_cli_reports import write_runs
 from test_layouts import BASELINE, OURS, group_records
 
+from tlcbench.bench.core.record import MEDIA_MISSING
 from tlcbench.reports.html import ReportInputs, write_report
 from tlcbench.reports.layouts import success_layout
 from tlcbench.reports.plots import severity_figure, success_bars_figure
-from tlcbench.reports.record_format import MEDIA_MISSING
 from tlcbench.reports.records import frame_path, load_runs, video_path
 
 CHROMIUM_FLAGS = [
@@ -45,7 +45,7 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
         Image.fromarray(frame).save(frame_path(runs[1], key))
     video_path(runs[1], f"{OURS}-None-v1").parent.mkdir()
     video_path(runs[1], f"{OURS}-None-v1").write_bytes(b"not really a video")
-    # u1 was filmed on a full disk: its record says why it has no video (bench.driver), and no file exists.
+    # u1 was filmed on a full disk: its record says why it has no video (bench.engine.driver), and no file exists.
     log = runs[1] / "episodes.jsonl"
     lines = [json.loads(line) for line in log.read_text().splitlines()]
     for record in lines:

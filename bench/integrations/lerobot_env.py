@@ -40,9 +40,11 @@ from lerobot.configs import PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.configs import LiberoEnv as LeRobotLiberoConfig
 
+from tlcbench.bench.suites.protocol import scene_of
+
 if TYPE_CHECKING:
-    from tlcbench.bench.episodes import EpisodeSpec
-    from tlcbench.bench.rollout import EpisodeRun
+    from tlcbench.bench.engine.episodes import EpisodeSpec
+    from tlcbench.bench.engine.rollout import EpisodeRun
 
 __all__ = ["ENV_TYPE", "POLICY_NAME", "LeRobotEpisodeEnv", "TlcbenchEnvConfig", "scene_start"]
 
@@ -53,19 +55,8 @@ CAMERA_FEATURES = {"agentview": "pixels/agentview_image", "robot0_eye_in_hand": 
 
 
 def _env_flag(name: str) -> str:
+    """How lerobot-eval names a field: `--env.robot_init` (its config fields are tlcbench's options)."""
     return f"--env.{name}"
-
-
-def _task_ids(text: str) -> tuple[int, ...]:
-    """`0,3,5-9` -> (0, 3, 5, 6, 7, 8, 9)."""
-    ids: list[int] = []
-    try:
-        for token in text.split(","):
-            low, _, high = token.strip().partition("-")
-            ids.extend(range(int(low), int(high or low) + 1))
-    except ValueError:
-        raise ValueError(f"--env.tasks takes task ids such as 0,3,5-9, got '{text}'") from None
-    return tuple(ids)
 
 
 @EnvConfig.register_subclass(ENV_TYPE)
@@ -98,7 +89,7 @@ class TlcbenchEnvConfig(EnvConfig):
         unknown = [c for c in self.camera_names if c not in CAMERA_FEATURES]
         if unknown:
             raise ValueError(f"--env.cameras: unknown camera(s) {unknown}; valid: {', '.join(CAMERA_FEATURES)}")
-        from tlcbench.bench.protocols import UnknownProtocolError, get_protocol
+        from tlcbench.bench.core.protocols import UnknownProtocolError, get_protocol
 
         try:
             protocol = get_protocol(self.protocol)
@@ -133,46 +124,30 @@ class TlcbenchEnvConfig(EnvConfig):
         return libero_env_preprocessor(), PolicyProcessorPipeline(steps=[])
 
     def plan(self) -> dict[str, dict[int, list[EpisodeSpec]]]:
-        """tlcbench's episodes of this config, per suite part and task, in `tlcbench run`'s order; ValueError (or
-        UnknownNameError, a LookupError) naming the option at fault."""
-        from tlcbench.bench.episodes import MAX_EPISODES, RunSpec
-        from tlcbench.bench.official import protocol_options
-        from tlcbench.bench.perturbing import check_levels, parse_levels, resolve_selection
-        from tlcbench.bench.registry import SUITES
+        """tlcbench's episodes of this config, per suite part and task, in `tlcbench run`'s order, planned by the
+        engine's one planner (`bench.engine.plan`); UsageError naming the option at fault as `--env.<field>`."""
+        from tlcbench.bench.core.errors import UsageError
+        from tlcbench.bench.engine.plan import RunRequest, plan_spec
+        from tlcbench.bench.suites.protocol import BenchmarkOptions
         from tlcbench.policies.base import PolicyIdentity
 
-        suite = SUITES.get(self.suite)
-        official = getattr(suite, "official", False)
         assets = Path(self.liberoplus_assets).expanduser() if self.liberoplus_assets is not None else None
-        fields = protocol_options(
-            suite, category=self.category, sample=self.sample, robot_init=self.robot_init, prompt=self.prompt,
-            assets=assets, perturbed=self.perturb != "none", flag=_env_flag,
-        )  # fmt: skip
-        ids = _task_ids(self.tasks) if self.tasks is not None else None
-        choices, levels = resolve_selection(self.perturb), parse_levels(self.levels)
-        check_levels(choices, levels)
-        spec = RunSpec(
-            policy=POLICY_NAME,
-            checkpoint=None,
-            suite=self.suite,
-            tasks=None if ids is None else {part: ids for part in suite.parts},
-            # Every init state: lerobot-eval's --eval.n_episodes decides how many are played (official: one).
-            episodes=1 if official else MAX_EPISODES,
-            seed=self.seed,
-            max_steps=self.max_steps,
-            image_size=self.image_size,
-            perturbations=choices,
-            levels=levels,
-            variants=self.variants,
-            protocol=self.protocol,
-            seeding=self.seeding,
-            **fields,
+        benchmark = BenchmarkOptions(
+            category=self.category, sample=self.sample, robot_init=self.robot_init, prompt=self.prompt, assets=assets
         )
+        request = RunRequest(
+            policy=POLICY_NAME, suite=self.suite, tasks=self.tasks, seed=self.seed, max_steps=self.max_steps,
+            image_size=self.image_size, protocol=self.protocol, seeding=self.seeding, perturb=self.perturb,
+            levels=self.levels, variants=self.variants, benchmark=benchmark,
+            # Every init state: lerobot-eval's --eval.n_episodes decides how many are played (LIBERO-plus: one).
+            episodes="all",
+        )  # fmt: skip
+        planned_spec = plan_spec(request, flag=_env_flag)
         planned: dict[str, dict[int, list[EpisodeSpec]]] = {}
-        for episode in spec.expand(suite, PolicyIdentity(POLICY_NAME)):
+        for episode in planned_spec.spec.expand(planned_spec.suite, PolicyIdentity(POLICY_NAME)):
             planned.setdefault(episode.suite, {}).setdefault(episode.task_id, []).append(episode)
         if not planned:
-            raise ValueError(f"the options select no episode of suite '{self.suite}'")
+            raise UsageError(f"the options select no episode of suite '{self.suite}'")
         return planned
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, Any]]:
@@ -283,7 +258,7 @@ class LeRobotEpisodeEnv(gym.Env):
         cameras: tuple[str, ...] = tuple(CAMERA_FEATURES),
         episode_log: str | None = None,
     ) -> None:
-        from tlcbench.bench.registry import SUITES
+        from tlcbench.bench.engine.registry import SUITES
 
         if not specs:
             raise ValueError("a task needs at least one episode")
@@ -296,8 +271,7 @@ class LeRobotEpisodeEnv(gym.Env):
         self.scene = self.suite.make_env(
             spec.suite, spec.task_id, cameras=cameras, image_size=spec.image_size, max_steps=spec.max_steps, **assets
         )  # its simulator is built on the first reset, unless a warm one of the same scene is taken over then
-        scene_key = getattr(self.suite, "scene_key", None)
-        where = scene_key(spec.suite, spec.task_id) if scene_key is not None else (spec.suite, spec.task_id)
+        where = scene_of(self.suite, spec.suite, spec.task_id)
         self._scene_id = (suite, where, spec.max_steps, spec.image_size, tuple(cameras), spec.assets)
         self._slot = first
         self._closed = False
@@ -313,7 +287,7 @@ class LeRobotEpisodeEnv(gym.Env):
         self._start: dict[str, Any] = {}
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
-        from tlcbench.bench.rollout import EpisodeRun
+        from tlcbench.bench.engine.rollout import EpisodeRun
 
         super().reset(seed=seed)
         self._finish()  # an episode lerobot-eval stopped stepping is logged as it stands

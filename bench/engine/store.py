@@ -40,7 +40,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO, Self
 
-from tlcbench.reports.record_format import EPISODES_FILE, MANIFEST_FILE, STATUSES
+from tlcbench.bench.core.errors import TlcbenchError, UsageError
+from tlcbench.bench.core.record import DAMAGED_FILE, EPISODES_FILE, LOCK_FILE, MANIFEST_FILE, STATUSES
 
 try:  # POSIX only; without it we simply do not guard against a second concurrent driver
     import fcntl
@@ -63,18 +64,15 @@ __all__ = [
 
 # Both statuses mean the episode ran to an end; retrying errors is the driver's decision, not the store's.
 FINISHED_STATUSES = frozenset(STATUSES)
-LOCK_FILE = ".tlcbench.lock"
-# Where `salvage` moves the lines it could not read: kept, never deleted, for whoever wants to look.
-DAMAGED_FILE = "episodes.damaged.jsonl"
 # Out of space on the device, or out of the user's quota on it: the same remedy.
 NO_SPACE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 
 
-class FolderBusyError(RuntimeError):
+class FolderBusyError(UsageError, RuntimeError):
     """Another process holds the run folder's lock (it is running, or resuming, a run there)."""
 
 
-class StorageFullError(OSError):
+class StorageFullError(TlcbenchError, OSError):
     """A write to the run folder failed for lack of space; the folder was left at its last whole record."""
 
     def __init__(self, path: Path, cause: OSError) -> None:
@@ -101,7 +99,7 @@ def _no_space(exc: OSError) -> bool:
     return exc.errno in NO_SPACE_ERRNOS
 
 
-class SpecMismatchError(Exception):
+class SpecMismatchError(UsageError):
     """The run folder already holds results of a different run spec."""
 
     def __init__(self, out: Path, differences: list[str]) -> None:
@@ -342,8 +340,8 @@ class ResultStore:
             self._finished.add(key)
 
     def save_media(self, key: str, media: dict[str, bytes]) -> None:
-        """Store an episode's video and first frame (`bench.videos`) where the reports look for them."""
-        from tlcbench.reports.record_format import frame_path, video_path
+        """Store an episode's video and first frame (`bench.engine.videos`) where the reports look for them."""
+        from tlcbench.bench.core.record import frame_path, video_path
 
         files = [(video_path(self.out, key), media.get("video")), (frame_path(self.out, key), media.get("first_frame"))]
         try:

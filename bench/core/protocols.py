@@ -21,6 +21,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from tlcbench.bench.core.errors import UsageError
+
 __all__ = [
     "DEFAULT_PROTOCOL",
     "LEGACY_PROTOCOL",
@@ -59,7 +61,7 @@ class Protocol:
         return out
 
 
-class UnknownProtocolError(ValueError):
+class UnknownProtocolError(UsageError):
     """A protocol name that is not defined; names the valid ones."""
 
     def __init__(self, name: str) -> None:
@@ -102,7 +104,7 @@ def get_protocol(name: str) -> Protocol:
 
 def legacy_hint(differences: list[str]) -> str | None:
     """How to resume a run folder made before protocols existed, given how its identity differs from the command's
-    (`bench.store.spec_differences`); None when that is not why they differ."""
+    (`bench.engine.store.spec_differences`); None when that is not why they differ."""
     default_size = f"image_size: 224 -> {PROTOCOLS[DEFAULT_PROTOCOL].render_size}"
     if not any(d.startswith("protocol: <absent>") or d == default_size for d in differences):
         return None

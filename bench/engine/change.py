@@ -23,13 +23,13 @@ from __future__ import annotations
 
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
-from tlcbench.bench.episodes import NO_PERTURBATION, EpisodeSpec
-from tlcbench.perturbations.scene import object_start_positions
+from tlcbench.bench.engine.episodes import NO_PERTURBATION, EpisodeSpec
+from tlcbench.perturbations.scene import Scene, object_start_positions
 
 __all__ = ["ChangeMeter", "FirstLook", "first_look", "image_change", "measured_change", "ssim"]
 
@@ -39,6 +39,13 @@ _C1 = (0.01 * 255) ** 2
 _C2 = (0.03 * 255) ** 2
 # Unperturbed first looks of official base episodes a worker keeps (each serves every variant of its base task).
 _CACHE_SIZE = 64
+
+
+@runtime_checkable
+class NamesPixelKeys(Protocol):
+    """An env that says under which observation keys its cameras' images arrive (LIBERO's: image, image2)."""
+
+    def pixel_keys(self, cameras: Collection[str]) -> list[str]: ...
 
 
 def _luminance(image: npt.NDArray[Any]) -> npt.NDArray[np.float64]:
@@ -95,7 +102,7 @@ def first_look(obs: Mapping[str, Any], scene: Any, keys: Collection[str] | None 
     eef = np.asarray(robot.get("eef", {}).get("pos", ()), dtype=np.float64)
     frames = (obs.get("pixels") or {}).items()
     pixels = {k: np.array(v, copy=True) for k, v in frames if keys is None or k in keys}
-    objects = object_start_positions(scene) if hasattr(scene, "movable_objects") else {}
+    objects = object_start_positions(scene) if isinstance(scene, Scene) else {}
     return FirstLook(pixels, joints, eef, objects)
 
 
@@ -160,8 +167,9 @@ class ChangeMeter:
         self._looks: dict[tuple[Any, ...], FirstLook] = {}
 
     def _keys(self, env: Any) -> Collection[str] | None:
-        to_keys = getattr(env, "pixel_keys", None)
-        return None if self.cameras is None or to_keys is None else set(to_keys(self.cameras))
+        if self.cameras is None or not isinstance(env, NamesPixelKeys):
+            return None
+        return set(env.pixel_keys(self.cameras))
 
     def reference(self, spec: EpisodeSpec, env: Any) -> tuple[str, FirstLook] | None:
         """(variant id, first look) of `spec`'s paired unperturbed episode; None when it has none."""

@@ -30,14 +30,15 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from tlcbench.bench.change import ChangeMeter
-from tlcbench.bench.episodes import EpisodeSpec
-from tlcbench.bench.faults import OUT_OF_MEMORY_PREFIX, POLICY_ERROR_PREFIX, TIMEOUT_PREFIX, is_out_of_memory
-from tlcbench.bench.lockstep import run_lockstep
-from tlcbench.bench.registry import POLICIES, SUITES
-from tlcbench.bench.rollout import EpisodeInterrupted, error_record, run_episode
-from tlcbench.policies.base import Policy, PolicyUnavailableError
-from tlcbench.reports.record_format import STATUS_ERROR
+from tlcbench.bench.core.record import STATUS_ERROR, EpisodeRecord, error_kind_of
+from tlcbench.bench.engine.change import ChangeMeter
+from tlcbench.bench.engine.episodes import EpisodeSpec
+from tlcbench.bench.engine.faults import timeout_message
+from tlcbench.bench.engine.records import error_record
+from tlcbench.bench.engine.registry import SUITES, build_policy
+from tlcbench.bench.engine.rollout import EpisodeInterrupted, run_episodes
+from tlcbench.bench.suites.protocol import FilmsCameras, scene_of
+from tlcbench.policies.base import BatchPolicy, Policy
 
 __all__ = [
     "EpisodeChunks",
@@ -50,58 +51,20 @@ __all__ = [
 ]
 
 
-def build_policy(name: str, checkpoint: str | None = None, **options: Any) -> Policy:
-    """Instantiate a policy of the POLICIES registry (UnknownNameError, PluginLoadError, ValueError)."""
-    return POLICIES.get(name)(checkpoint=checkpoint, **options)
-
-
 # -- One worker: a policy and a cached env --
-
-
-class _PolicyGuard:
-    """The policy as the rollout sees it, noting whether the policy itself raised (a policy error, not retried).
-
-    A `PolicyUnavailableError` (its server is down, its link broke) is not the policy's fault: it stays an
-    infrastructure error, which `faults.RetryingExecutor` runs again.
-    """
-
-    def __init__(self, policy: Policy) -> None:
-        self._policy = policy
-        self.raised = False
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._policy, name)
-
-    def _call(self, method: Callable[..., Any], *args: Any) -> Any:
-        try:
-            return method(*args)
-        except PolicyUnavailableError:
-            raise  # its server or link failed: an infrastructure error (retried), not the policy's own fault
-        except Exception as exc:
-            self.raised = not is_out_of_memory(exc)  # memory is the machine's limit as much as the policy's
-            raise
-
-    def reset(self, seed: Any, task: Any) -> None:
-        self._call(self._policy.reset, seed, task)
-
-    def act(self, observation: dict[str, Any], instruction: str) -> Any:
-        return self._call(self._policy.act, observation, instruction)
-
-    def needs_frame(self, step: int) -> bool:
-        return self._call(self._policy.needs_frame, step)
 
 
 class Worker:
     """Runs episode specs with one policy, rebuilding the env only when the task changes.
 
-    With `envs_per_worker` K above 1, `run_many` steps K episodes in lockstep, each on its own env, with one
-    batched policy call per step (`bench.lockstep`); `run` is one episode on the first env.
+    With `envs_per_worker` K above 1, `run_many` steps K episodes at once, each on its own env, with one batched
+    policy call per step; `run` is one episode on the first env. Both are the one rollout loop.
     """
 
     def __init__(self, policy: Policy, suite: Any, videos: bool = False, envs_per_worker: int = 1) -> None:
         if envs_per_worker < 1:
             raise ValueError(f"envs per worker must be at least 1, got {envs_per_worker}")
-        if envs_per_worker > 1 and not getattr(policy, "batches", False):
+        if envs_per_worker > 1 and not (isinstance(policy, BatchPolicy) and policy.batches):
             name = policy.identity.name
             raise ValueError(f"policy '{name}' cannot act for several episodes at once: use --envs-per-worker 1")
         self.policy = policy
@@ -112,39 +75,22 @@ class Worker:
         self._base_env: tuple[tuple, Any] | None = None  # an official variant's base task (for its measured change)
         self.meter = ChangeMeter(self._base_env_for, cameras=tuple(policy.cameras))
 
-    def run(self, spec: EpisodeSpec, should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+    def run(self, spec: EpisodeSpec, should_stop: Callable[[], bool] | None = None) -> EpisodeRecord:
         """The record of one episode; never raises for a failure of the policy or the env.
 
         EpisodeInterrupted is raised when `should_stop` answers True (polled every step).
         """
-        if spec.policy != self.policy.identity:
-            # The key names a policy: running another one under it would file wrong results.
-            return error_record(spec, f"worker policy {self.policy.identity} is not the episode's {spec.policy}")
-        try:
-            env = self._env_for(0, spec)
-            task = self.suite.tasks(spec.suite)[spec.task_id]
-        except Exception as exc:
-            self.drop_env(0)
-            return error_record(spec, exc)
-        guard = _PolicyGuard(self.policy)
-        record = run_episode(
-            env,
-            guard,  # type: ignore[arg-type]
-            spec,
-            task,
-            should_stop,
-            film=self.videos,
-            meter=self.meter,
-        )
-        return self._filed(0, record, guard.raised)
+        (record,) = self.run_many([spec], should_stop)
+        return record
 
     def run_many(
         self,
         specs: Iterable[EpisodeSpec],
         should_stop: Callable[[], bool] | None = None,
         episode_timeout: float | None = None,
-    ) -> Iterator[dict[str, Any]]:
-        """The records of `specs`, `envs_per_worker` of them in lockstep, each as it ends (in finishing order).
+    ) -> Iterator[EpisodeRecord]:
+        """The records of `specs`, `envs_per_worker` of them at once, each as it ends (in finishing order): the one
+        rollout loop (`bench.engine.rollout.run_episodes`).
 
         An episode over `episode_timeout` seconds of its own time (polled every step; the steps of the episodes it
         shares the worker with are not its time) ends as a timeout error record;
@@ -154,47 +100,43 @@ class Worker:
 
         def env_for(slot: int, spec: EpisodeSpec) -> Any:
             if spec.policy != self.policy.identity:
+                # The key names a policy: running another one under it would file wrong results.
                 raise ValueError(f"worker policy {self.policy.identity} is not the episode's {spec.policy}")
             return self._env_for(slot, spec)
 
-        timeout = episode_timeout
-        for slot, record, policy_failed in run_lockstep(
+        for slot, record in run_episodes(
             lambda: next(pending, None),
             env_for,
-            self.policy,  # type: ignore[arg-type]
+            self.policy,
             lambda spec: self.suite.tasks(spec.suite)[spec.task_id],
             self.envs_per_worker,
             should_stop,
-            episode_timeout=timeout,
-            timeout_record=lambda spec: error_record(spec, timeout_message(timeout or 0.0)),
+            episode_timeout=episode_timeout,
             film=self.videos,
             meter=self.meter,
         ):
-            yield self._filed(slot, record, policy_failed)
+            yield self._filed(slot, record)
 
-    def _filed(self, slot: int, record: dict[str, Any], policy_failed: bool) -> dict[str, Any]:
-        """The record as it is stored: a policy's failure marked so (never retried); a failed env dropped."""
+    def _filed(self, slot: int, record: EpisodeRecord) -> EpisodeRecord:
+        """The record as it is stored; after an error the slot's env is dropped (after memory ran out, all)."""
         if record["status"] == STATUS_ERROR:
-            if record["error"].startswith(OUT_OF_MEMORY_PREFIX):
+            if error_kind_of(record) == "oom":
                 self.drop_env()  # free what this worker can before the retry
                 self._close_base_env()
                 gc.collect()
-            elif policy_failed or record["error"] == "non-finite action":
-                record["error"] = POLICY_ERROR_PREFIX + record["error"]  # see bench.faults: never retried
             self.drop_env(slot)  # an env that raised mid-episode may be left half-stepped: never reuse it
         return record
 
     def _env_for(self, slot: int, spec: EpisodeSpec) -> Any:
         # Tasks that share a scene (the official variants of one base task) share the env: soft resets apply.
-        scene = getattr(self.suite, "scene_key", None)
-        where = scene(spec.suite, spec.task_id) if scene is not None else (spec.suite, spec.task_id)
+        where = scene_of(self.suite, spec.suite, spec.task_id)
         key = (where, spec.max_steps, spec.image_size)
         built = self._envs.get(slot)
         if built is None or built[0] != key:
             self.drop_env(slot)
             cameras = tuple(self.policy.cameras)
             if self.videos:  # the film shows every camera, whichever the policy reads
-                cameras = tuple(getattr(self.suite, "cameras", cameras))
+                cameras = tuple(self.suite.cameras) if isinstance(self.suite, FilmsCameras) else cameras
             env = self.suite.make_env(
                 spec.suite,
                 spec.task_id,
@@ -266,17 +208,13 @@ class Executor(Protocol):
     def request_stop(self) -> None:
         """Stop soon: `run` yields no more records. Safe to call from a signal handler (it only sets a flag)."""
 
+    def request_drain(self) -> None:
+        """Start no more episodes (also those already queued to a worker); those in progress finish. A flag too."""
+
     def close(self) -> None: ...
 
 
-# An executor may also have `request_drain()`: start no more episodes, let those in progress finish (a flag too).
-
-
 # -- In this process --
-
-
-def timeout_message(seconds: float) -> str:
-    return f"{TIMEOUT_PREFIX}the episode ran over --episode-timeout {seconds:g} s"
 
 
 class InProcessExecutor:
@@ -290,33 +228,15 @@ class InProcessExecutor:
         self.worker = worker
         self.episode_timeout = episode_timeout
         self._stopping = False
-        self._deadline = float("inf")
 
-    def run(self, episodes: Iterable[EpisodeSpec]) -> Iterator[dict[str, Any]]:
-        if self.worker.envs_per_worker > 1:
-            try:
-                yield from self.worker.run_many(episodes, lambda: self._stopping, self.episode_timeout)
-            except EpisodeInterrupted:
-                return  # the episodes in progress are abandoned: a resume runs them again
-            return
-        for spec in episodes:
-            if self._stopping:
-                return
-            if self.episode_timeout is not None:
-                self._deadline = time.monotonic() + self.episode_timeout
-            try:
-                record = self.worker.run(spec, should_stop=self._stop_requested)
-            except EpisodeInterrupted:
-                if self._stopping:
-                    return  # the episode in progress is abandoned: a resume runs it again
-                self.worker.drop_env()  # ended mid-episode: never reuse that env
-                record = error_record(spec, timeout_message(self.episode_timeout or 0.0))
-            finally:
-                self._deadline = float("inf")
-            yield record
+    def run(self, episodes: Iterable[EpisodeSpec]) -> Iterator[EpisodeRecord]:
+        try:
+            yield from self.worker.run_many(episodes, lambda: self._stopping, self.episode_timeout)
+        except EpisodeInterrupted:
+            return  # the episodes in progress are abandoned: a resume runs them again
 
-    def _stop_requested(self) -> bool:
-        return self._stopping or time.monotonic() > self._deadline
+    def request_drain(self) -> None:
+        """Nothing is queued ahead in this process: the driver's own queue stops handing out episodes."""
 
     def request_stop(self) -> None:
         self._stopping = True  # for good: a stopped executor runs nothing more
@@ -380,8 +300,6 @@ def _run_in_process(specs: list[EpisodeSpec], episode_timeout: float | None = No
             sys.modules["torch"].set_num_threads(_process_threads)
         # multiprocessing ends its children with os._exit, which skips atexit: its own finalizers still run.
         multiprocessing.util.Finalize(None, _close_process_worker, exitpriority=10)
-    if len(specs) == 1 and _process_worker.envs_per_worker == 1:
-        return [_process_worker.run(specs[0])]
     return list(_process_worker.run_many(specs, episode_timeout=episode_timeout))
 
 
@@ -552,7 +470,7 @@ class ProcessPoolExecutor:
                     late = [f for f in in_flight if now - started[f] > self.episode_timeout * len(in_flight[f])]
                     if late:
                         message = timeout_message(self.episode_timeout)
-                        timed_out = [error_record(spec, message) for f in late for spec in in_flight.pop(f)]
+                        timed_out = [error_record(spec, message, "timeout") for f in late for spec in in_flight.pop(f)]
                         abandoned.extend(in_flight.values())
                         in_flight.clear()
                         self._stop_pool(pool, graceful=False)  # kills the hung process with the others

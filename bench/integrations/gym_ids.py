@@ -1,9 +1,9 @@
 """Gymnasium ids for LIBERO's tasks, as a user outside the harness makes them::
 
     import gymnasium as gym
-    import tlcbench.bench.gym_ids  # registers tlcbench/LiberoSpatial-0-v0 ... tlcbench/Libero90-89-v0
+    import tlcbench.bench.integrations.gym_ids  # registers tlcbench/LiberoSpatial-0-v0 ... tlcbench/Libero90-89-v0
 
-    env = gym.make("tlcbench/LiberoSpatial-0-v0")          # or gym.make("tlcbench.bench.gym_ids:tlcbench/...")
+    env = gym.make("tlcbench/LiberoSpatial-0-v0")  # or gym.make("tlcbench.bench.integrations.gym_ids:tlcbench/...")
     obs, info = env.reset(seed=0)                           # obs["pixels"]["image"]: the agentview, every step
 
 An id's env renders both cameras every step (the harness renders only the frames a policy reads; a plain user

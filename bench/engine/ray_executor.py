@@ -29,9 +29,10 @@ import time
 from collections.abc import Iterable, Iterator
 from typing import Any
 
-from tlcbench.bench.episodes import EpisodeSpec
-from tlcbench.bench.executors import STOP_POLL_S, EpisodeChunks, Worker, WorkerSetup, timeout_message
-from tlcbench.bench.rollout import error_record
+from tlcbench.bench.engine.episodes import EpisodeSpec
+from tlcbench.bench.engine.executors import STOP_POLL_S, EpisodeChunks, Worker, WorkerSetup
+from tlcbench.bench.engine.faults import timeout_message
+from tlcbench.bench.engine.records import error_record
 
 __all__ = ["RayExecutor", "import_ray"]
 
@@ -65,8 +66,6 @@ class _EpisodeActor:
                 self.worker = self.setup.build()
             except Exception as exc:
                 return [error_record(spec, exc) for spec in specs]
-        if len(specs) == 1 and self.worker.envs_per_worker == 1:
-            return [self.worker.run(specs[0])]
         return list(self.worker.run_many(specs, episode_timeout=episode_timeout))
 
     def close(self) -> None:
@@ -102,6 +101,9 @@ class RayExecutor:
         self.episode_timeout = episode_timeout
         self._stopping = False
 
+    def request_drain(self) -> None:
+        """An actor is given episodes as it goes idle, from the driver's queue, which stops handing them out."""
+
     def request_stop(self) -> None:
         self._stopping = True  # for good: a stopped executor runs nothing more
 
@@ -117,7 +119,7 @@ class RayExecutor:
         handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
         ray.init(address=self.address, include_dashboard=False, log_to_driver=False)
         # Ray's core installs its own SIGTERM handler, which aborts the driver: the driver's handler (a preempted
-        # run stops cleanly and says how to resume, bench.driver) must stay the one that answers.
+        # run stops cleanly and says how to resume, bench.engine.driver) must stay the one that answers.
         for sig, handler in handlers.items():
             if handler is not None:
                 signal.signal(sig, handler)
@@ -214,7 +216,7 @@ class RayExecutor:
                             del in_flight[ref]
                             replace(index)  # kills the hung actor's process
                             for spec in chunk:
-                                yield error_record(spec, timeout_message(self.episode_timeout))
+                                yield error_record(spec, timeout_message(self.episode_timeout), "timeout")
         finally:
             if finished:
                 with contextlib.suppress(Exception):

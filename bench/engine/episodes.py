@@ -19,7 +19,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tlcbench.bench.protocols import DEFAULT_PROTOCOL, LEGACY_PROTOCOL, get_protocol
+from tlcbench.bench.core.errors import UsageError
+from tlcbench.bench.core.protocols import DEFAULT_PROTOCOL, LEGACY_PROTOCOL, get_protocol
+from tlcbench.bench.core.vocab import N_INIT_STATES
+from tlcbench.bench.suites.protocol import BuiltOnBase, PlansEpisodes
 from tlcbench.policies.base import PolicyIdentity, TaskInfo, json_digest
 
 if TYPE_CHECKING:
@@ -27,8 +30,8 @@ if TYPE_CHECKING:
 
 __all__ = ["MAX_EPISODES", "SEEDINGS", "EpisodeSpec", "PerturbationSpec", "RunSpec"]
 
-# LIBERO ships 50 init states per task; an episode index is an init state index.
-MAX_EPISODES = 50
+# An episode index is an init state index.
+MAX_EPISODES = N_INIT_STATES
 # How LIBERO's fixture placement is seeded: from each episode's own seed, or as the reference clients do, one
 # stream per task seeded with the run seed, its episodes (init states 0, 1, ...) drawing in order
 # (bench/suites/fixture_stream).
@@ -82,7 +85,7 @@ class EpisodeSpec:
     official: Mapping[str, Any] | None = field(default=None, hash=False)
     # Where a user's LIBERO-plus assets are (for variants that need them): a location, not an identity.
     assets: str | None = field(default=None, compare=False)
-    # The protocol the run follows (bench.protocols): recorded; what of it changes the outcome (render size, step
+    # The protocol the run follows (bench.core.protocols): recorded; what of it changes the outcome (render size, step
     # limit) is in the fields above, so an episode run under another protocol with the same values is the same.
     protocol: str = field(default=DEFAULT_PROTOCOL, compare=False)
     seeding: str = "episode"  # SEEDINGS: where LIBERO's fixture placement draws from
@@ -163,7 +166,7 @@ class RunSpec:
     perturbations: tuple[tuple[str, ...], ...] = ()
     levels: tuple[int, ...] = (1, 2, 3, 4, 5)
     variants: int = 1
-    grid: str | None = None  # a named grid (bench.perturbing.GRIDS) instead of perturbations x levels x variants
+    grid: str | None = None  # a named grid (bench.engine.perturbing.GRIDS) instead of perturbations x levels x variants
     # Official-variant suites (LIBERO-plus) only; None elsewhere, and then absent from the identity.
     categories: tuple[str, ...] | None = None  # only variants of these categories
     sample: int | None = None  # a stratified sample of this many variants
@@ -173,32 +176,32 @@ class RunSpec:
     # What the policy is built with besides the checkpoint (a policy behind a server: url, profile). Not in the
     # identity: the policy's own identity covers what of it changes an outcome (the profile), a URL is a location.
     policy_options: tuple[tuple[str, Any], ...] = field(default=(), compare=False)
-    protocol: str = DEFAULT_PROTOCOL  # bench.protocols: render size, step limits, wait steps of a reference client
+    protocol: str = DEFAULT_PROTOCOL  # bench.core.protocols: render size, step limits, wait steps of a reference client
     seeding: str = "episode"  # SEEDINGS: fixtures from each episode's seed, or the reference clients' task stream
 
     def __post_init__(self) -> None:
         if self.seeding not in SEEDINGS:
-            raise ValueError(f"seeding must be one of {', '.join(SEEDINGS)}, got '{self.seeding}'")
+            raise UsageError(f"seeding must be one of {', '.join(SEEDINGS)}, got '{self.seeding}'")
         protocol = get_protocol(self.protocol)  # UnknownProtocolError (a ValueError) naming the valid ones
         if self.image_size is None:
             object.__setattr__(self, "image_size", protocol.render_size)
         if not 1 <= self.episodes <= MAX_EPISODES:
-            raise ValueError(f"episodes must be in 1..{MAX_EPISODES}, got {self.episodes}")
+            raise UsageError(f"episodes must be in 1..{MAX_EPISODES}, got {self.episodes}")
         if self.max_steps is not None and self.max_steps < 1:
-            raise ValueError(f"max steps must be at least 1, got {self.max_steps}")
+            raise UsageError(f"max steps must be at least 1, got {self.max_steps}")
         if self.seed < 0:
-            raise ValueError(f"seed must be non-negative, got {self.seed}")  # SeedSequence entropy is unsigned
+            raise UsageError(f"seed must be non-negative, got {self.seed}")  # SeedSequence entropy is unsigned
         if self.image_size is not None and self.image_size < 1:
-            raise ValueError(f"image size must be at least 1, got {self.image_size}")
+            raise UsageError(f"image size must be at least 1, got {self.image_size}")
         if self.variants < 1:
-            raise ValueError(f"variants must be at least 1, got {self.variants}")
+            raise UsageError(f"variants must be at least 1, got {self.variants}")
         object.__setattr__(self, "perturbations", tuple(tuple(c) for c in self.perturbations))
         object.__setattr__(self, "levels", tuple(self.levels))
         if self.tasks is not None:
             for part, ids in self.tasks.items():
                 repeated = sorted({i for i in ids if list(ids).count(i) > 1})
                 if repeated:  # the same episode twice would have the same key
-                    raise ValueError(f"task id(s) {', '.join(map(str, repeated))} of {part} given twice")
+                    raise UsageError(f"task id(s) {', '.join(map(str, repeated))} of {part} given twice")
             # Frozen: normalize through object.__setattr__ so equal specs compare and serialize equally.
             object.__setattr__(self, "tasks", {p: tuple(int(i) for i in ids) for p, ids in self.tasks.items()})
 
@@ -237,8 +240,7 @@ class RunSpec:
         built on (`suite.base_part`, where a suite derives its parts from LIBERO's), else the suite's own."""
         if self.max_steps is not None:
             return self.max_steps
-        base_part = getattr(suite, "base_part", None)
-        base: str = base_part(part) if base_part is not None else part
+        base = suite.base_part(part) if isinstance(suite, BuiltOnBase) else part
         limit = get_protocol(self.protocol).step_limit(base)
         own: int = suite.max_steps(part)
         return limit if limit is not None else own
@@ -255,8 +257,8 @@ class RunSpec:
 
     def perturbation_cells(self) -> list[PerturbationSpec]:
         """What every (task, init state) meets: each choice at each level, `variants` times; or the grid's cells."""
-        from tlcbench.bench.perturbing import GRIDS, describe
-        from tlcbench.bench.registry import PERTURBATIONS
+        from tlcbench.bench.engine.perturbing import GRIDS, describe
+        from tlcbench.bench.engine.registry import PERTURBATIONS
 
         if self.grid is not None:
             cells = GRIDS[self.grid]()["cells"]
@@ -267,7 +269,7 @@ class RunSpec:
         specs = []
         for choice, level, variant in cells:
             group, name = describe(choice)
-            versions = tuple(int(getattr(PERTURBATIONS.get(n), "version", 1)) for n in choice)
+            versions = tuple(int(PERTURBATIONS.get(n).version) for n in choice)
             specs.append(PerturbationSpec(group, name, level, variant, versions=versions))
         return specs
 
@@ -275,7 +277,7 @@ class RunSpec:
         """The selected tasks in suite-part order; ValueError naming the valid range for an unknown task id."""
         unknown_parts = sorted(set(self.tasks or {}) - set(suite.parts))
         if unknown_parts:
-            raise ValueError(f"suite '{suite.name}' has no part(s) {', '.join(unknown_parts)}")
+            raise UsageError(f"suite '{suite.name}' has no part(s) {', '.join(unknown_parts)}")
         selected: list[TaskInfo] = []
         for part in suite.parts:
             tasks = suite.tasks(part)
@@ -285,7 +287,7 @@ class RunSpec:
                 continue
             for task_id in ids:
                 if not 0 <= task_id < len(tasks):
-                    raise ValueError(f"task id {task_id} out of range for {part}: valid 0..{len(tasks) - 1}")
+                    raise UsageError(f"task id {task_id} out of range for {part}: valid 0..{len(tasks) - 1}")
                 selected.append(tasks[task_id])
         return selected
 
@@ -318,18 +320,10 @@ class RunSpec:
         )
 
     def expand(self, suite: Suite, policy: PolicyIdentity) -> list[EpisodeSpec]:
-        """Every episode of the run, in a deterministic order: suite part, task (as selected), init state,
-        perturbation cell. On an official-variant suite: one episode per selected variant (`expand_official`)."""
-        if getattr(suite, "official", False):
-            from tlcbench.bench.official import expand_official
-
-            episodes: list[EpisodeSpec] = expand_official(self, suite, policy)
-            return episodes
-        if hasattr(suite, "episode_perturbation"):  # a benchmark's suite with a fixed perturbation (LIBERO-PRO)
-            from tlcbench.bench.official import expand_protocol
-
-            protocol: list[EpisodeSpec] = expand_protocol(self, suite, policy)
-            return protocol
+        """Every episode of the run, in a deterministic order: a benchmark suite's own plan (`PlansEpisodes`),
+        else suite part, task (as selected), init state, perturbation cell."""
+        if isinstance(suite, PlansEpisodes):
+            return suite.plan(self, policy)
         cells = self.perturbation_cells()
         return [
             self.episode(task, init_state, cell, suite, policy)

@@ -15,7 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from tlcbench.bench.registry import PERTURBATIONS, UnknownNameError
+from tlcbench.bench.core.errors import UsageError
+from tlcbench.bench.core.vocab import GROUPS
+from tlcbench.bench.engine.registry import PERTURBATIONS, UnknownNameError
 from tlcbench.perturbations.base import LEVELS
 
 __all__ = [
@@ -30,7 +32,7 @@ __all__ = [
 ]
 
 # Group order of the paper's Table 3.
-GROUP_ORDER = ("camera", "robot", "language", "light", "background", "noise", "layout")
+GROUP_ORDER = GROUPS
 PerturbationChoice = tuple[str, ...]  # perturbation names composed in one episode
 
 
@@ -39,7 +41,7 @@ def group_members() -> dict[str, list[str]]:
     members: dict[str, list[str]] = {}
     for name in PERTURBATIONS.names():
         cls = PERTURBATIONS.get(name)
-        if getattr(cls, "selectable", True):  # fixed-parameter ones (official variants) come with their suite
+        if cls.selectable:  # fixed-parameter ones (official variants) come with their suite
             members.setdefault(cls.group, []).append(name)
     ordered = [g for g in GROUP_ORDER if g in members] + sorted(set(members) - set(GROUP_ORDER))
     return {g: sorted(members[g]) for g in ordered}
@@ -53,7 +55,7 @@ def resolve_selection(text: str) -> tuple[PerturbationChoice, ...]:
     members = group_members()
     if text == "all":  # every graded perturbation: probes (one level, a question to the policy) are asked by name
         graded = (name for names in members.values() for name in names)
-        return tuple((name,) for name in graded if getattr(PERTURBATIONS.get(name), "graded", True))
+        return tuple((name,) for name in graded if PERTURBATIONS.get(name).graded)
     choices: list[PerturbationChoice] = []
     for token in text.split(","):
         parts = []
@@ -61,14 +63,14 @@ def resolve_selection(text: str) -> tuple[PerturbationChoice, ...]:
             part = part.strip()
             if part in members:
                 parts.append(members[part])
-            elif part in PERTURBATIONS and getattr(PERTURBATIONS.get(part), "selectable", True):
+            elif part in PERTURBATIONS and PERTURBATIONS.get(part).selectable:
                 parts.append([part])
             else:
                 valid = [*members, *(n for names in members.values() for n in names), "all", "none"]
                 raise UnknownNameError("perturbation or group", part, valid)
         for combo in itertools.product(*parts):
             if len({PERTURBATIONS.get(n).group for n in combo}) < len(combo):
-                raise ValueError(f"'{token}' composes two perturbations of one group; compose different groups")
+                raise UsageError(f"'{token}' composes two perturbations of one group; compose different groups")
             if combo not in choices:
                 choices.append(combo)
     return tuple(choices)
@@ -82,7 +84,7 @@ def check_levels(choices: Sequence[PerturbationChoice], levels: Sequence[int]) -
         if missing:
             valid = ",".join(str(level) for level in own)
             absent = ",".join(map(str, missing))
-            raise ValueError(f"perturbation '{name}' has no level {absent}; its levels: {valid} (--levels {valid})")
+            raise UsageError(f"perturbation '{name}' has no level {absent}; its levels: {valid} (--levels {valid})")
 
 
 def parse_levels(text: str) -> tuple[int, ...]:
@@ -94,10 +96,10 @@ def parse_levels(text: str) -> tuple[int, ...]:
             start, stop = int(low), int(high or low)
             levels.update(range(start, stop + 1))
     except ValueError:
-        raise ValueError(f"--levels takes 1-5, 3 or 1,3,5; got '{text}'") from None
+        raise UsageError(f"--levels takes 1-5, 3 or 1,3,5; got '{text}'") from None
     bad = sorted(levels - set(LEVELS))
     if bad or not levels:
-        raise ValueError(f"levels must be within 1..5, got '{text}'")
+        raise UsageError(f"levels must be within 1..5, got '{text}'")
     return tuple(sorted(levels))
 
 

@@ -22,7 +22,7 @@ import signal
 import subprocess
 import sys
 import threading
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from importlib import metadata
@@ -30,14 +30,15 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from tlcbench.bench.episodes import EpisodeSpec, RunSpec
-from tlcbench.bench.executors import Executor
-from tlcbench.bench.faults import is_infrastructure_error
-from tlcbench.bench.protocols import get_protocol
-from tlcbench.bench.store import ResultStore, StorageFullError
-from tlcbench.bench.videos import MEDIA_KEY
+from tlcbench.bench.core.errors import EXIT_INTERRUPTED, EXIT_STORAGE_FULL, EXIT_TOO_MANY_ERRORS
+from tlcbench.bench.core.protocols import get_protocol
+from tlcbench.bench.core.record import MEDIA_MISSING, STATUS_ERROR
+from tlcbench.bench.engine.episodes import EpisodeSpec, RunSpec
+from tlcbench.bench.engine.executors import Executor
+from tlcbench.bench.engine.faults import is_infrastructure_error
+from tlcbench.bench.engine.store import ResultStore, StorageFullError
+from tlcbench.bench.engine.videos import MEDIA_KEY
 from tlcbench.policies.base import PolicyIdentity, ServerInfo
-from tlcbench.reports.record_format import MEDIA_MISSING, STATUS_ERROR
 
 __all__ = [
     "INTERRUPTED_EXIT",
@@ -121,12 +122,11 @@ def build_manifest(
 
 # -- Stopping cleanly --
 
-# 128 + the signal, as shells report a process the signal ended: 130 for Ctrl-C (SIGINT), 143 for SIGTERM.
-INTERRUPTED_EXIT = 128 + signal.SIGINT
-# The run stopped itself: more error records than --max-errors (2 is taken by usage errors).
-TOO_MANY_ERRORS_EXIT = 3
-# The run stopped because the run folder's disk (or quota) is full.
-STORAGE_FULL_EXIT = 4
+# The exit codes of a stopped run (bench.core.errors): 128 + the signal, as shells report a process the signal
+# ended (130 for Ctrl-C, 143 for SIGTERM); 3 for more error records than --max-errors; 4 for a full disk.
+INTERRUPTED_EXIT = EXIT_INTERRUPTED
+TOO_MANY_ERRORS_EXIT = EXIT_TOO_MANY_ERRORS
+STORAGE_FULL_EXIT = EXIT_STORAGE_FULL
 
 
 class StopSignals:
@@ -234,9 +234,7 @@ def drive(
 
     def on_stop() -> None:
         pending.close()
-        drain = getattr(executor, "request_drain", None)  # also episodes already queued to a worker
-        if drain is not None:
-            drain()
+        executor.request_drain()  # also episodes already queued to a worker
         if stop_grace <= 0:
             executor.request_stop()
             return
@@ -268,9 +266,8 @@ def drive(
         finally:
             for timer in timers:
                 timer.cancel()
-            close = getattr(records, "close", None)  # a generator: ends a process pool now, not at collection
-            if close is not None:
-                close()
+            if isinstance(records, Generator):  # ends a process pool now, not at collection
+                records.close()
             executor.close()
     outcome.interrupted, outcome.signum = stop.requested, stop.signum
     return outcome

@@ -7,8 +7,10 @@ An episode's record has status "error" when it could not run to an outcome. Two 
   MemoryError or a CUDA out-of-memory error, in the policy too: `out of memory: `). They say nothing certain
   about the policy, so the episode is run again, at most `retries` times.
 - policy errors: the policy raised, or returned a NaN/inf action. Every episode reseeds the policy from its
-  spec, so running it again reproduces the same fault: it is recorded once and never retried. The worker
-  marks them with the `policy: ` prefix of the error message.
+  spec, so running it again reproduces the same fault: it is recorded once and never retried.
+
+Which kind an error is gets decided once, where the episode ended (`error_kind`), and stored in its record
+(`error_kind`; the message keeps a readable prefix: `policy: `, `timeout: `, `out of memory: `).
 
 A task failure (status "ok", success False) is an outcome, never an error, and never retried::
 
@@ -19,20 +21,28 @@ A task failure (status "ok", success False) is an outcome, never an error, and n
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterable, Iterator
-from typing import Any
+from collections.abc import Generator, Iterable, Iterator
+from typing import TYPE_CHECKING, Any
 
-from tlcbench.bench.episodes import EpisodeSpec
-from tlcbench.reports.record_format import STATUS_ERROR
+from tlcbench.bench.core.record import ErrorKind, error_kind_of
+from tlcbench.policies.base import PolicyUnavailableError
+
+if TYPE_CHECKING:
+    from tlcbench.bench.engine.executors import Executor
+from tlcbench.bench.engine.episodes import EpisodeSpec
 
 __all__ = [
     "OUT_OF_MEMORY_PREFIX",
     "POLICY_ERROR_PREFIX",
     "TIMEOUT_PREFIX",
     "EpisodeQueue",
+    "NonFiniteActionError",
     "RetryingExecutor",
+    "error_kind",
+    "error_message",
     "is_infrastructure_error",
     "is_out_of_memory",
+    "timeout_message",
 ]
 
 POLICY_ERROR_PREFIX = "policy: "
@@ -45,9 +55,44 @@ def is_out_of_memory(exc: BaseException) -> bool:
     return isinstance(exc, MemoryError) or type(exc).__name__ == "OutOfMemoryError"
 
 
+class NonFiniteActionError(ValueError):
+    """The policy returned NaN or inf: stepping the simulator with it would corrupt the episode."""
+
+
+def error_kind(exc: BaseException, *, by_policy: bool) -> ErrorKind:
+    """The kind of the error `exc` ended an episode with; `by_policy`: a call of the policy raised it.
+
+    Memory is the machine's limit as much as the policy's, and a policy that cannot be reached (its server, its
+    link) is not at fault: both infrastructure. A non-finite action is the policy's wherever it is noticed.
+    """
+    if is_out_of_memory(exc):
+        return "oom"
+    if isinstance(exc, NonFiniteActionError):
+        return "policy"
+    if by_policy and not isinstance(exc, PolicyUnavailableError):
+        return "policy"
+    return "infra"
+
+
+def error_message(exc: BaseException | str, kind: ErrorKind) -> str:
+    """The record's `error`: the exception named, after the prefix that says its kind to a reader."""
+    text = exc if isinstance(exc, str) else str(exc) if isinstance(exc, NonFiniteActionError) else _describe(exc)
+    prefix = {"policy": POLICY_ERROR_PREFIX, "oom": OUT_OF_MEMORY_PREFIX, "timeout": TIMEOUT_PREFIX}.get(kind, "")
+    return text if text.startswith(prefix) else prefix + text
+
+
+def _describe(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
+
+
+def timeout_message(seconds: float) -> str:
+    return f"{TIMEOUT_PREFIX}the episode ran over --episode-timeout {seconds:g} s"
+
+
 def is_infrastructure_error(record: dict[str, Any]) -> bool:
     """An error record whose cause was not the policy (see the module doc)."""
-    return record.get("status") == STATUS_ERROR and not str(record.get("error") or "").startswith(POLICY_ERROR_PREFIX)
+    kind = error_kind_of(record)
+    return kind is not None and kind != "policy"
 
 
 class EpisodeQueue:
@@ -77,7 +122,7 @@ class EpisodeQueue:
 class RetryingExecutor:
     """Wraps an executor: an infrastructure error is run again up to `retries` times before it is yielded."""
 
-    def __init__(self, inner: Any, retries: int = 1) -> None:
+    def __init__(self, inner: Executor, retries: int = 1) -> None:
         if retries < 0:
             raise ValueError(f"retries must be non-negative, got {retries}")
         self.inner = inner
@@ -100,9 +145,8 @@ class RetryingExecutor:
                 record["retries"] = done
                 yield record
         finally:
-            close = getattr(records, "close", None)  # a generator: ends its pool now
-            if close is not None:
-                close()
+            if isinstance(records, Generator):  # ends its pool now
+                records.close()
 
     def request_stop(self) -> None:
         self.inner.request_stop()
@@ -110,9 +154,7 @@ class RetryingExecutor:
     def request_drain(self) -> None:
         """Start no more episodes, retries included (an error then is stored or dropped by the driver)."""
         self._draining = True
-        drain = getattr(self.inner, "request_drain", None)
-        if drain is not None:
-            drain()
+        self.inner.request_drain()
 
     def close(self) -> None:
         self.inner.close()

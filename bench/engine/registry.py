@@ -13,37 +13,19 @@ loaded lazily on first lookup; a decorator registers a class at run time (script
 
 from __future__ import annotations
 
-import difflib
 from collections.abc import Callable
 from importlib.metadata import EntryPoint, entry_points
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING, Any, cast
+
+from tlcbench.bench.core.errors import PluginLoadError, UnknownNameError, closest_first
 
 if TYPE_CHECKING:
     from tlcbench.bench.suites.protocol import Suite
     from tlcbench.perturbations.base import Perturbation
-    from tlcbench.policies.base import PolicyFactory
+    from tlcbench.policies.base import Policy, PolicyFactory
 
-__all__ = ["PERTURBATIONS", "POLICIES", "SUITES", "PluginLoadError", "Registry", "UnknownNameError", "closest_first"]
-
-
-def closest_first(name: str, valid: list[str]) -> list[str]:
-    """Valid names ordered by similarity to `name` (closest first), then alphabetically."""
-    close = difflib.get_close_matches(name, valid, n=len(valid), cutoff=0.0)
-    return close + sorted(set(valid) - set(close))
-
-
-class UnknownNameError(LookupError):
-    """A lookup miss; the message lists the valid names, closest first."""
-
-    def __init__(self, kind: str, name: str, valid: list[str]) -> None:
-        ordered = closest_first(name, valid)
-        hint = f"; did you mean '{ordered[0]}'?" if ordered and difflib.get_close_matches(name, valid, 1) else ""
-        super().__init__(f"unknown {kind} '{name}'{hint} valid: {', '.join(ordered)}")
-        self.kind, self.name, self.valid = kind, name, ordered
-
-
-class PluginLoadError(ImportError):
-    """An entry point that is declared but fails to import."""
+__all__ = ["PERTURBATIONS", "POLICIES", "SUITES", "PluginLoadError", "Registry", "UnknownNameError", "build_policy",
+           "closest_first"]  # fmt: skip
 
 
 class Registry[T]:
@@ -95,3 +77,8 @@ class Registry[T]:
 SUITES: Registry[Suite] = Registry("suite", "tlcbench.suites")
 POLICIES: Registry[PolicyFactory] = Registry("policy", "tlcbench.policies")
 PERTURBATIONS: Registry[type[Perturbation]] = Registry("perturbation", "tlcbench.perturbations")
+
+
+def build_policy(name: str, checkpoint: str | None = None, **options: Any) -> Policy:
+    """Instantiate a policy of the POLICIES registry (UnknownNameError, PluginLoadError; the policy's own errors)."""
+    return POLICIES.get(name)(checkpoint=checkpoint, **options)
