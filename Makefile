@@ -26,17 +26,17 @@ LIBEROPLUS_STAMP := $(LIBEROPLUS_ENV)/.tlcbench-liberoplus-pins
 setup: $(STAMP) $(OPENPI_STAMP) $(REFERENCE_STAMP) $(LIBEROPLUS_STAMP)
 
 # LIBERO-plus's own wheel with its own pins (numpy<2, gym<0.27, mujoco<3.4), whose modules tlcbench's venv never
-# imports, for tests/bench/test_liberoplus_own_env.py; reused offline once built.
+# imports, for tests/integration/bench/test_liberoplus_own_env.py; reused offline once built.
 $(LIBEROPLUS_STAMP): scripts/liberoplus_env.sh | $(STAMP)
 	scripts/liberoplus_env.sh $(LIBEROPLUS_ENV) && touch $@
 
 # The LIBERO stack behind the published numbers (mujoco 3.2.3, robosuite 1.4.1, hf-libero's original LIBERO,
-# numpy 1.26) in an environment of its own, for tests/bench/test_reference_stack.py; reused offline once built.
+# numpy 1.26) in an environment of its own, for tests/integration/bench/test_reference_stack.py; reused offline once built.
 $(REFERENCE_STAMP): scripts/reference_env.sh | $(STAMP)
 	scripts/reference_env.sh $(REFERENCE_ENV) && touch $@
 
 # openpi's own websocket client and server (PyPI; they pin numpy<2) in an environment of their own, for the
-# interoperability tests of --policy openpi (tests/bench/test_remote_openpi.py); reused offline once built.
+# interoperability tests of --policy openpi (tests/integration/bench/test_remote_openpi.py); reused offline once built.
 $(OPENPI_STAMP): scripts/openpi_env.sh | $(STAMP)
 	scripts/openpi_env.sh $(OPENPI_ENV) && touch $@
 
@@ -68,7 +68,8 @@ demo: setup
 	$(VENV)/bin/tlcbench run --policy scripted --suite libero_object --tasks 0,1,2 --episodes 2 --out runs/demo
 
 # Two pytest workers, one test module each at a time (module fixtures build their scenes once), longest modules
-# first (tests/conftest.py). test-fast leaves out the tests marked slow: the loop between commits.
+# first (tests/conftest.py). test-fast is the unit tests (tests/unit: seconds, no simulator): the loop between
+# commits.
 PYTEST_PARALLEL := -n 2 --dist loadfile --no-loadscope-reorder
 # The slowest tests, printed at the end of every run: where to look first when the suite grows.
 PYTEST_DURATIONS := --durations=25
@@ -77,7 +78,7 @@ test: setup
 	$(PY) -m pytest -q $(PYTEST_PARALLEL) $(PYTEST_DURATIONS)
 
 test-fast: setup
-	$(PY) -m pytest -q $(PYTEST_PARALLEL) -m "not slow"
+	$(PY) -m pytest -q $(PYTEST_PARALLEL) tests/unit
 
 # The manual (docs/, mkdocs.yml) as a static site in build/site; strict: a broken link or anchor fails it.
 docs: setup

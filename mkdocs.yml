@@ -1,4 +1,4 @@
-# The tlcbench manual: `make docs` builds it (mkdocs build --strict); tests/test_docs.py builds it in `make test`.
+# The tlcbench manual: `make docs` builds it (mkdocs build --strict); tests/unit/test_docs.py builds it in `make test`.
 site_name: tlcbench manual
 site_description: A robustness benchmark harness for robot manipulation policies on LIBERO
 docs_dir: docs

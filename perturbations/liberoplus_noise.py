@@ -31,6 +31,8 @@ Example::
     >>> out = corrupt(frame, "fog", noise_params("fog", 4), np.random.default_rng(0))
     >>> out.shape, out.dtype
     ((96, 128, 3), dtype('uint8'))
+
+One concern in one module: LIBERO-plus's seven corruptions, as its code computes them (a faithful port).
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
+
+from tlcbench.bench.core.vocab import TRAINED_IMAGE_SIZE
 
 __all__ = [
     "NOISE_KINDS",
@@ -490,7 +494,7 @@ def _round(pixels: np.ndarray) -> np.ndarray:
     return np.clip(pixels + 0.5, 0, 255).astype(np.uint8)
 
 
-def _textured_frame(size: int = 224, seed: int = 0) -> np.ndarray:
+def _textured_frame(size: int = TRAINED_IMAGE_SIZE, seed: int = 0) -> np.ndarray:
     """A deterministic textured test frame: multi-scale colour noise with a few flat shapes and hard edges."""
     rng = np.random.default_rng(seed)
     total = np.zeros((size, size, 3), np.float32)
@@ -504,7 +508,7 @@ def _textured_frame(size: int = 224, seed: int = 0) -> np.ndarray:
 
 
 def frame_cost_table(
-    size: int = 224, repeats: int = 50, seed: int = 0, image: np.ndarray | None = None
+    size: int = TRAINED_IMAGE_SIZE, repeats: int = 50, seed: int = 0, image: np.ndarray | None = None
 ) -> dict[str, dict[int, float]]:
     """Median wall time in ms of one `corrupt` call per kind and severity (random draws and fog map included).
 

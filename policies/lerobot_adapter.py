@@ -10,6 +10,8 @@ raises `CheckpointError` (a ValueError) naming the entry that fits::
 
 Every observation goes through LeRobot's LIBERO contract (`libero_contract`), then the checkpoint's own
 preprocessor; the action through its postprocessor. `needs_frame` tells the rollout which steps feed a plan.
+
+One concern in one module: LeRobot's policies as tlcbench policies (one episode or several at once).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import Any, ClassVar, Self
 
 import numpy as np
 
+from tlcbench.bench.core.vocab import TRAINED_IMAGE_SIZE
 from tlcbench.policies.base import PolicyIdentity, TaskInfo
 from tlcbench.policies.batching import (
     episode_noise,
@@ -124,7 +127,7 @@ class LeRobotPolicy:
         return self
 
     @classmethod
-    def untrained_config(cls, image_size: int = 224, **overrides: Any) -> Any:
+    def untrained_config(cls, image_size: int = TRAINED_IMAGE_SIZE, **overrides: Any) -> Any:
         """A LeRobot config for LIBERO features (2 cameras, state 8, action 7), this entry's defaults, `overrides`."""
         from lerobot.configs import FeatureType, PolicyFeature
         from lerobot.policies.factory import make_policy_config
@@ -140,7 +143,9 @@ class LeRobotPolicy:
         return make_policy_config(cls.policy_type, input_features=inputs, output_features=outputs, **settings)
 
     @classmethod
-    def untrained(cls, dataset_stats: dict | None = None, image_size: int = 224, **overrides: Any) -> Self:
+    def untrained(
+        cls, dataset_stats: dict | None = None, image_size: int = TRAINED_IMAGE_SIZE, **overrides: Any
+    ) -> Self:
         """A freshly initialised policy with new processors (random weights apart from its pretrained encoders)."""
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
@@ -391,7 +396,7 @@ class TLCDiTAdapter(LeRobotPolicy):
     policy_type = "tlc_dit"
 
     @classmethod
-    def untrained_config(cls, image_size: int = 224, **overrides: Any) -> Any:
+    def untrained_config(cls, image_size: int = TRAINED_IMAGE_SIZE, **overrides: Any) -> Any:
         from tlcbench.policies.tlc_dit.configuration_tlc_dit import ABLATIONS
 
         return super().untrained_config(image_size, **{**ABLATIONS[cls.name], **overrides})

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tlcbench.bench.core.vocab import TRAINED_IMAGE_SIZE
+
 SMOLVLM_HUB_ID = "HuggingFaceTB/SmolVLM2-500M-Video-Instruct"  # SmolVLA's default backbone
 IMAGE_SIZE = 64  # the tests' image size; TLC-DiT's DINOv2 always gets an 8x8 patch grid
 # The tokenizers' vocabulary: words of LIBERO instructions (others map to <unk>).
@@ -233,7 +235,7 @@ def without_adaln_zero(policy: Any, seed: int = 0) -> Any:
     return policy
 
 
-def build_real_size_clip(folder: Path, image_size: int = 224) -> Path:
+def build_real_size_clip(folder: Path, image_size: int = TRAINED_IMAGE_SIZE) -> Path:
     """A randomly initialised CLIP with ViT-B/16's shapes (Multitask DiT's default encoder), built offline.
 
     For timing policies at their real size: the weights are random, the shapes and the compute are CLIP-B/16's.

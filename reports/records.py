@@ -19,13 +19,12 @@ Beside the records a run folder may hold media, named by the episode key (writte
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tlcbench.bench.core.record import EPISODES_FILE, FRAMES_DIR, VIDEOS_DIR, frame_path, video_path
+from tlcbench.bench.core.record import EPISODES_FILE, FRAMES_DIR, VIDEOS_DIR, frame_path, log_lines, video_path
 
 __all__ = [
     "EPISODES_FILE",
@@ -76,23 +75,14 @@ def episodes_file(run: Path) -> Path:
 def _read_one(path: Path) -> tuple[list[dict[str, Any]], list[CorruptLine]]:
     records: list[dict[str, Any]] = []
     corrupt: list[CorruptLine] = []
-    # Split on "\n" only, the separator the store writes. A final piece without "\n" is a line still being
-    # written (or torn by a crash): kept when it parses, reported otherwise.
-    lines = path.read_bytes().split(b"\n")
-    if not lines[-1]:
-        lines.pop()
-    for line_no, raw in enumerate(lines, start=1):
-        if not raw.strip():
-            continue
-        text = raw.decode("utf-8", errors="replace")
-        try:
-            record = json.loads(text)
-        except json.JSONDecodeError:
-            record = None
-        if isinstance(record, dict):
-            records.append(record)
+    # A final line without "\n" is still being written (or torn by a crash): kept when it parses, reported otherwise.
+    for line in log_lines(path.read_bytes()):
+        if line.record is not None:
+            records.append(line.record)
         else:
-            corrupt.append(CorruptLine(path=path, line_no=line_no, text=text))
+            corrupt.append(
+                CorruptLine(path=path, line_no=line.line_no, text=line.raw.decode("utf-8", errors="replace"))
+            )
     return records, corrupt
 
 

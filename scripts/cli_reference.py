@@ -3,7 +3,7 @@
 
 Every command and subcommand with its help text, and every argument and option with its help, read from the click
 command tree of the Typer app (`typer.main.get_command`), grouped into the panels `tlcbench CMD --help` shows. So
-the manual and `--help` say the same things: tests/test_docs.py fails when the committed page differs from what
+the manual and `--help` say the same things: tests/unit/test_docs.py fails when the committed page differs from what
 this script writes now, and names this command to regenerate it.
 
 Usage::

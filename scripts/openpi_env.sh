@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Builds .venv-openpi: openpi's own websocket client and server packages from PyPI, in an environment of their own
-# (they pin numpy<2, tlcbench's venv has numpy 2). tests/bench/test_remote_openpi.py serves a small policy with the
+# (they pin numpy<2, tlcbench's venv has numpy 2). tests/integration/bench/test_remote_openpi.py serves a small policy with the
 # real `openpi-server` from it and evaluates it with `tlcbench run --policy openpi`.
 # Idempotent and offline once built: an environment whose stamp matches the pins below is reused as it is.
 # Usage: scripts/openpi_env.sh [ENV_DIR]   (default: .venv-openpi; uv from .venv/bin/uv, or $UV)

@@ -1,10 +1,24 @@
-"""Shared fixtures: the tiny offline encoders (built once per session; real LIBERO envs are shared per module)."""
+"""The suite's layout and shared fixtures.
+
+Tests are laid out by kind, and each test gets the marker of its folder:
+
+    tests/unit/         seconds, no simulator: the engine's logic, the wires, the reports (`make test-fast`)
+    tests/integration/  real LIBERO scenes, Ray, servers, other projects' environments
+    tests/e2e/          the `tlcbench` command (and lerobot-eval, reproduce) run as a user runs it
+    tests/support/      helpers shared by the tests (a package: `from tests.support.cli import run_tlcbench`)
+
+The shared fixtures: the tiny offline encoders and LIBERO-shaped normalisation statistics (built once per session;
+real LIBERO envs are shared per module).
+"""
 
 from __future__ import annotations
 
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before robosuite is first imported
+
+from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -15,6 +29,29 @@ from tlcbench.policies.tiny import TinyEncoders, build_tiny_encoders
 def tiny_encoders(tmp_path_factory: pytest.TempPathFactory) -> TinyEncoders:
     """Tiny random CLIP, DINOv2 and SmolVLM folders standing in for the hub encoders."""
     return build_tiny_encoders(tmp_path_factory.mktemp("encoders"))
+
+
+@pytest.fixture(scope="session")
+def libero_stats() -> dict[str, dict[str, Any]]:
+    """Normalisation statistics shaped like a LIBERO dataset's (state 8, action 7, RGB images)."""
+    import torch
+
+    def stats(dim: int | tuple[int, ...]) -> dict[str, Any]:
+        shape = (dim,) if isinstance(dim, int) else dim
+        return {
+            "mean": torch.full(shape, 0.1),
+            "std": torch.full(shape, 0.5),
+            "min": torch.full(shape, -1.0),
+            "max": torch.full(shape, 1.0),
+        }
+
+    image = stats((3, 1, 1)) | {"mean": torch.full((3, 1, 1), 0.45), "std": torch.full((3, 1, 1), 0.25)}
+    return {
+        "observation.state": stats(8),
+        "action": stats(7),
+        "observation.images.image": image,
+        "observation.images.image2": image,
+    }
 
 
 # `make test` runs two pytest workers that take one module at a time, in collection order (--dist loadfile
@@ -41,7 +78,16 @@ LONGEST_FIRST = (
 )
 
 
+KINDS = ("unit", "integration", "e2e")
+TESTS = Path(__file__).parent
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Longest modules first; every module's tests stay together and in their order (the sort is stable)."""
+    """Each test marked with its folder's kind; the longest modules first, every module's tests together and in
+    their order (the sort is stable)."""
+    for item in items:
+        kind = item.path.relative_to(TESTS).parts[0]
+        if kind in KINDS:
+            item.add_marker(getattr(pytest.mark, kind))
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))

@@ -69,8 +69,9 @@ def execution_problem(options: ExecutionOptions) -> str | None:
 
 def make_executor(options: ExecutionOptions, spec: RunSpec, policy: Policy, suite: Any) -> Any:
     """The executor of a run; `policy` (built for validation) is used in-process or closed."""
-    from tlcbench.bench.engine.executors import InProcessExecutor, ProcessPoolExecutor, Worker, WorkerSetup
+    from tlcbench.bench.engine.executors import InProcessExecutor, ProcessPoolExecutor
     from tlcbench.bench.engine.faults import RetryingExecutor
+    from tlcbench.bench.engine.worker import Worker, WorkerSetup
 
     timeout = options.episode_timeout
     if options.executor == "local" and options.workers == 1:

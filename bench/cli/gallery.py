@@ -20,6 +20,7 @@ from tlcbench.bench.cli.options import (
     SuiteOption,
 )
 from tlcbench.bench.core.errors import UsageError
+from tlcbench.bench.core.vocab import DEFAULT_LEVELS
 
 __all__ = ["register"]
 
@@ -58,7 +59,7 @@ def gallery(
     task: Annotated[int, typer.Option(help="Task id within the suite (its first part).", show_default=False)],
     out: Annotated[Path, typer.Option(help="Output PNG.", show_default=False)],
     perturb: PerturbOption = "all",
-    levels: LevelsOption = "1-5",
+    levels: LevelsOption = DEFAULT_LEVELS,
     init_state: InitStateOption = 0,
     seed: SeedOption = 0,
     size: ImageSizeOption = 128,

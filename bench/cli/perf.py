@@ -26,6 +26,7 @@ import typer
 
 from tlcbench.bench.cli.options import CheckpointOption, ImageSizeOption, SuiteOption, TaskOption
 from tlcbench.bench.core.errors import UsageError
+from tlcbench.bench.core.vocab import TRAINED_IMAGE_SIZE
 
 __all__ = ["register"]
 
@@ -159,7 +160,7 @@ def perf(
     envs: Annotated[
         str, typer.Option(help="Episodes (K) the batch and plan sections compare with K = 1, comma-separated.")
     ] = "1,2,4,8",
-    size: ImageSizeOption = 224,
+    size: ImageSizeOption = TRAINED_IMAGE_SIZE,
     seed: Annotated[int, typer.Option(help="Seed of the actions and episodes.")] = 0,
 ) -> None:
     """Measure harness overhead, lazy rendering, lerobot_eval, worker scaling, memory and perturbation costs."""

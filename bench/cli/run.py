@@ -25,6 +25,8 @@ from tlcbench.bench.cli.options import (
     UrlOption,
 )
 from tlcbench.bench.core.errors import RunStopped, UsageError
+from tlcbench.bench.core.protocols import DEFAULT_PROTOCOL
+from tlcbench.bench.core.vocab import DEFAULT_LEVELS
 
 if TYPE_CHECKING:
     from tlcbench.bench.cli.execution import ExecutionOptions
@@ -213,7 +215,7 @@ def run(
             "profile needs a render size gets it)."
         ),
     ] = None,
-    protocol: ProtocolOption = "openpi",
+    protocol: ProtocolOption = DEFAULT_PROTOCOL,
     seeding: Annotated[
         str,
         typer.Option(
@@ -292,7 +294,7 @@ def run(
         typer.Option(help="Run folder (default: runs/<policy>-<suite>-seed<S>).", rich_help_panel="Execution"),
     ] = None,
     perturb: PerturbOption = "none",
-    levels: LevelsOption = "1-5",
+    levels: LevelsOption = DEFAULT_LEVELS,
     variants: Annotated[
         int, typer.Option(help="Draws per perturbation and level.", rich_help_panel="Perturbations")
     ] = 1,

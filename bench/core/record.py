@@ -25,7 +25,8 @@ might add, or none) as no outcome.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import json
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NotRequired, TypedDict, get_args
@@ -47,10 +48,12 @@ __all__ = [
     "VIDEOS_DIR",
     "EpisodeRecord",
     "ErrorKind",
+    "LogLine",
     "Tally",
     "error_kind_of",
     "frame_path",
     "has_outcome",
+    "log_lines",
     "video_path",
 ]
 
@@ -188,3 +191,35 @@ class Tally:
     def rate(self) -> float | None:
         """successes / n in [0, 1]; None without an outcome."""
         return self.successes / self.n if self.n else None
+
+
+@dataclass(frozen=True)
+class LogLine:
+    """One line of `episodes.jsonl` as read back: its number (as `sed -n Np` counts), its bytes, and what it is."""
+
+    line_no: int
+    raw: bytes  # without the newline
+    ended: bool  # False for a last line without "\n" (still being written, or torn by a crash)
+    record: dict[str, Any] | None  # the JSON object on it, if it holds one
+    problem: str | None  # why it is not an episode record (None: it is one, with a string `key`)
+
+
+def log_lines(data: bytes) -> Iterator[LogLine]:
+    """The lines of an episode log, blank ones left out: the one parser of `episodes.jsonl`, used by the store (a
+    resume), `tlcbench salvage` and the reports, which each decide what to do with a line that is not a record.
+
+    Lines are split on "\\n" only, the separator the store writes.
+    """
+    pieces = data.split(b"\n")
+    for line_no, raw in enumerate(pieces, start=1):
+        if not raw.strip():
+            continue
+        ended = line_no < len(pieces)
+        try:
+            parsed = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            yield LogLine(line_no, raw, ended, None, f"corrupt record ({exc})")
+            continue
+        record = parsed if isinstance(parsed, dict) else None
+        keyed = record is not None and isinstance(record.get("key"), str)
+        yield LogLine(line_no, raw, ended, record, None if keyed else "not an episode record (no 'key')")

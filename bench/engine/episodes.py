@@ -21,7 +21,7 @@ import numpy as np
 
 from tlcbench.bench.core.errors import UsageError
 from tlcbench.bench.core.protocols import DEFAULT_PROTOCOL, LEGACY_PROTOCOL, get_protocol
-from tlcbench.bench.core.vocab import N_INIT_STATES
+from tlcbench.bench.core.vocab import N_INIT_STATES, TRAINED_IMAGE_SIZE
 from tlcbench.bench.suites.protocol import BuiltOnBase, PlansEpisodes
 from tlcbench.policies.base import PolicyIdentity, TaskInfo, json_digest
 
@@ -80,7 +80,7 @@ class EpisodeSpec:
     seed: int  # the run seed
     max_steps: int
     policy: PolicyIdentity
-    image_size: int = 224
+    image_size: int = TRAINED_IMAGE_SIZE
     # An official benchmark variant (LIBERO-plus): its name, category, base task and protocol options.
     official: Mapping[str, Any] | None = field(default=None, hash=False)
     # Where a user's LIBERO-plus assets are (for variants that need them): a location, not an identity.

@@ -30,9 +30,10 @@ from collections.abc import Iterable, Iterator
 from typing import Any
 
 from tlcbench.bench.engine.episodes import EpisodeSpec
-from tlcbench.bench.engine.executors import STOP_POLL_S, EpisodeChunks, Worker, WorkerSetup
+from tlcbench.bench.engine.executors import STOP_POLL_S, EpisodeChunks
 from tlcbench.bench.engine.faults import timeout_message
 from tlcbench.bench.engine.records import error_record
+from tlcbench.bench.engine.worker import Worker, WorkerSetup
 
 __all__ = ["RayExecutor", "import_ray"]
 

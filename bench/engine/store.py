@@ -23,6 +23,8 @@ Guarantees:
   ``StorageFullError``, which names the folder and its free space.
 - a damaged line in the middle is refused with its line number; ``salvage_log`` (`tlcbench salvage`) moves such
   lines aside so that a resume re-runs their episodes.
+
+One concern in one module: the run folder, written exactly once per episode and read back (resume, salvage).
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ from types import TracebackType
 from typing import Any, BinaryIO, Self
 
 from tlcbench.bench.core.errors import TlcbenchError, UsageError
-from tlcbench.bench.core.record import DAMAGED_FILE, EPISODES_FILE, LOCK_FILE, MANIFEST_FILE, STATUSES
+from tlcbench.bench.core.record import DAMAGED_FILE, EPISODES_FILE, LOCK_FILE, MANIFEST_FILE, STATUSES, log_lines
 
 try:  # POSIX only; without it we simply do not guard against a second concurrent driver
     import fcntl
@@ -286,19 +288,15 @@ class ResultStore:
     def _index(self, data: bytes) -> None:
         self._finished.clear()
         self._present.clear()
-        # Split on "\n" only, the separator we write, so line numbers match what `sed -n Np` shows.
-        for line_no, line in enumerate(data.split(b"\n")[:-1], start=1):
-            if not line.strip():
+        # A last line without "\n" was cut off by `open` (a torn write): every other line must be a record.
+        for line in log_lines(data):
+            if not line.ended:
                 continue
-            try:
-                record = json.loads(line)
-            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                raise ValueError(f"{self._at(line_no)}: corrupt record ({exc}){self._salvage_hint}") from exc
-            if not isinstance(record, dict) or not isinstance(record.get("key"), str):
-                raise ValueError(f"{self._at(line_no)}: not an episode record (no 'key'){self._salvage_hint}")
-            self._present.add(record["key"])
-            if record.get("status") in FINISHED_STATUSES:
-                self._finished.add(record["key"])
+            if line.problem is not None or line.record is None:
+                raise ValueError(f"{self._at(line.line_no)}: {line.problem}{self._salvage_hint}")
+            self._present.add(line.record["key"])
+            if line.record.get("status") in FINISHED_STATUSES:
+                self._finished.add(line.record["key"])
 
     def _at(self, line_no: int) -> str:
         return f"{self.episodes_path}, line {line_no}"
@@ -432,15 +430,13 @@ def salvage_log(out: Path) -> Salvage:
         kept: list[bytes] = []
         moved: list[tuple[int, bytes]] = []
         keys: set[str] = set()
-        for line_no, line in enumerate(episodes.read_bytes().splitlines(keepends=True), start=1):
-            if not line.strip():
-                continue
-            key = _record_key(line) if line.endswith(b"\n") else None
+        for line in log_lines(episodes.read_bytes()):
+            key = line.record["key"] if line.ended and line.problem is None and line.record is not None else None
             if key is None or key in keys:
-                moved.append((line_no, line if line.endswith(b"\n") else line + b"\n"))
+                moved.append((line.line_no, line.raw + b"\n"))
                 continue
             keys.add(key)
-            kept.append(line)
+            kept.append(line.raw + b"\n")
         if moved:
             with open(out / DAMAGED_FILE, "ab") as f:
                 f.write(b"".join(line for _, line in moved))
@@ -454,13 +450,3 @@ def salvage_log(out: Path) -> Salvage:
         argv = json.loads((out / MANIFEST_FILE).read_text(encoding="utf-8"))["command"]
         command = shlex.join(["tlcbench", *argv]) if argv else None
     return Salvage(kept=len(kept), moved=tuple(n for n, _ in moved), command=command)
-
-
-def _record_key(line: bytes) -> str | None:
-    """The key of an episode record, or None for a line that is not one."""
-    try:
-        record = json.loads(line)
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        return None
-    key = record.get("key") if isinstance(record, dict) else None
-    return key if isinstance(key, str) else None

@@ -40,11 +40,13 @@ from lerobot.configs import PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.configs import LiberoEnv as LeRobotLiberoConfig
 
+from tlcbench.bench.core.protocols import DEFAULT_PROTOCOL
+from tlcbench.bench.core.vocab import DEFAULT_LEVELS
 from tlcbench.bench.suites.protocol import scene_of
 
 if TYPE_CHECKING:
+    from tlcbench.bench.engine.episode_run import EpisodeRun
     from tlcbench.bench.engine.episodes import EpisodeSpec
-    from tlcbench.bench.engine.rollout import EpisodeRun
 
 __all__ = ["ENV_TYPE", "POLICY_NAME", "LeRobotEpisodeEnv", "TlcbenchEnvConfig", "scene_start"]
 
@@ -69,11 +71,11 @@ class TlcbenchEnvConfig(EnvConfig):
     seed: int = 0  # the run seed of `tlcbench run --seed`: env seeds and perturbation draws follow from it
     max_steps: int | None = None  # the step limit (default: the protocol's for the suite)
     image_size: int | None = None  # the side of every camera's square image (default: the protocol's)
-    protocol: str = "openpi"  # `tlcbench run --protocol`: openpi (LIBERO's published protocol) or lerobot
+    protocol: str = DEFAULT_PROTOCOL  # `tlcbench run --protocol`: openpi (LIBERO's published protocol) or lerobot
     seeding: str = "episode"  # `tlcbench run --seeding`: episode, or task (the reference clients' fixture stream)
     cameras: str = "agentview,robot0_eye_in_hand"  # rendered as pixels.image and pixels.image2
     perturb: str = "none"  # graded perturbations: names or groups, `a,b` separately, `a+b` composed
-    levels: str = "1-5"  # their levels: 1-5, 3 or 1,3,5
+    levels: str = DEFAULT_LEVELS  # their levels: 1-5, 3 or 1,3,5
     variants: int = 1  # draws per perturbation and level
     category: str | None = None  # LIBERO-plus / LIBERO-PRO: only variants of these categories (camera,robot)
     sample: int | None = None  # LIBERO-plus: a stratified sample of this many variants
@@ -287,7 +289,7 @@ class LeRobotEpisodeEnv(gym.Env):
         self._start: dict[str, Any] = {}
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
-        from tlcbench.bench.engine.rollout import EpisodeRun
+        from tlcbench.bench.engine.episode_run import EpisodeRun
 
         super().reset(seed=seed)
         self._finish()  # an episode lerobot-eval stopped stepping is logged as it stands

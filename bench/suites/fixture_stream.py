@@ -8,8 +8,8 @@ before it drew. tlcbench reseeds every episode from its own seed instead (the sa
 resets: each earlier reset's draws are drawn again, in the same order and number, and nothing else is done.
 
 What one full reset of LIBERO draws, in order (measured against hf-libero on robosuite 1.4.1, tests in
-tests/bench/test_reference_stack.py): each robot's initialization noise (`randn(len(init_qpos))`, drawn even at
-magnitude 0), each articulated object's state sampler once per compiled model so far (LIBERO appends a model's
+tests/integration/bench/test_reference_stack.py): each robot's initialization noise (`randn(len(init_qpos))`, drawn
+even at magnitude 0), each articulated object's state sampler once per compiled model so far (LIBERO appends a model's
 samplers at every load and never drops them: the env's construction and each full reset add one copy, so reset k
 of a task runs k + 2 copies), then the object placement and its two conditional samplers. A placement that fails
 its sampler's retries draws again in the reference, which this does not replay (it has not been seen in LIBERO's

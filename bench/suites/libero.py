@@ -8,8 +8,11 @@ rendering while the frames nobody looks at cost nothing.
 Episodes of one task reuse the compiled scene (a soft reset, ~0.2 s with its first frame, instead of a 2-3 s
 recompile that also keeps ~16 MB more memory each time): the model parameters saved after the last compile are
 written back and edited textures restored first, and the data reset is followed by the forwards a hard reset runs
-(the solver's warm start), so an episode is exactly the one a hard reset would give (tests/bench/test_soft_reset.py).
+(the solver's warm start), so an episode is exactly the one a hard reset would give
+(tests/integration/bench/test_soft_reset.py).
 LIBERO's own tasks, init states and envs come from `libero_tasks`.
+
+One concern in one module: a LIBERO task as a Gymnasium env and a perturbations Scene, reset as LIBERO resets.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import numpy as np
 
 from tlcbench.bench.core import vocab
 from tlcbench.bench.core.protocols import DEFAULT_PROTOCOL, PROTOCOLS
+from tlcbench.bench.core.vocab import TRAINED_IMAGE_SIZE
 from tlcbench.bench.suites.fixture_stream import enter_stream, sampler_copies
 from tlcbench.bench.suites.libero_state import privileged_state
 from tlcbench.bench.suites.libero_tasks import control_env, init_states, suite_tasks
@@ -130,7 +134,7 @@ class LiberoTaskEnv(gym.Env):
         task_id: int,
         *,
         cameras: tuple[str, ...] = tuple(CAMERA_KEYS),
-        image_size: int = 224,
+        image_size: int = TRAINED_IMAGE_SIZE,
         privileged: bool = False,
         settle_steps: int = SETTLE_STEPS,
         max_steps: int | None = None,

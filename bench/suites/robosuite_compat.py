@@ -10,8 +10,8 @@ episode that touches link 7 moves differently without it.
 `apply()` adds that geom to the Panda's parsed XML tree on robosuite 1.4.0, right after robosuite reads the file and
 before its robot model sorts, names and recolours the geoms, so the geom goes through robosuite's own processing
 exactly as the one in 1.4.1's file does (it becomes `robot0_link7_collision`, one of the robot's contact geoms). The
-compiled model then equals 1.4.1's array for array (tests/bench/test_reference_stack.py). On any other robosuite it
-does nothing.
+compiled model then equals 1.4.1's array for array (tests/integration/bench/test_reference_stack.py). On any other
+robosuite it does nothing.
 """
 
 from __future__ import annotations

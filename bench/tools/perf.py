@@ -12,6 +12,8 @@ so a noisy neighbour slows both; it reports the median of each side and the medi
 - 1 vs 2 worker processes: steady-state episodes per hour (from the second finished episode of each worker on);
 - K episodes in lockstep vs 1 (batched policy calls): `perf_batch`; batched plans alone: `perf_plan`;
 - peak memory of a worker process, and the per-frame cost of the observation perturbations.
+
+One concern in one module: the harness's own cost per episode stage, measured side by side (`tlcbench perf`).
 """
 
 from __future__ import annotations
@@ -26,10 +28,11 @@ from typing import Any
 import numpy as np
 
 from tlcbench.bench.core.record import has_outcome
+from tlcbench.bench.core.vocab import TRAINED_IMAGE_SIZE
 from tlcbench.bench.engine.episodes import EpisodeSpec, RunSpec
-from tlcbench.bench.engine.executors import WorkerSetup
 from tlcbench.bench.engine.registry import SUITES
 from tlcbench.bench.engine.rollout import run_episode
+from tlcbench.bench.engine.worker import WorkerSetup
 from tlcbench.bench.suites.libero import CAMERA_KEYS, NOOP_ACTION, SETTLE_STEPS, LiberoTaskEnv, control_env, init_states
 from tlcbench.policies.base import PolicyIdentity, TaskInfo
 
@@ -59,7 +62,7 @@ class PerfSetup:
     episodes: int = 2
     max_steps: int = 64
     repeats: int = 3
-    image_size: int = 224
+    image_size: int = TRAINED_IMAGE_SIZE
     seed: int = 0
 
     def specs(self, policy: PolicyIdentity, episodes: int | None = None) -> list[EpisodeSpec]:

@@ -90,8 +90,9 @@ def batch_scaling(
     its buffers new), so the rates are steady-state ones; the envs are closed after it, since every env holds its
     own compiled LIBERO scene (about 1 GB each here).
     """
-    from tlcbench.bench.engine.executors import InProcessExecutor, Worker
+    from tlcbench.bench.engine.executors import InProcessExecutor
     from tlcbench.bench.engine.registry import build_policy
+    from tlcbench.bench.engine.worker import Worker
 
     policy = build_policy(name, str(checkpoint))
     if max(envs) > 1:

@@ -24,7 +24,7 @@ patched. The vector env is wrapped in a
 pass-through that only counts `step` calls (LeRobot's results don't report steps).
 
 A caller may look inside the run: `before_eval(vec_env, policy)` is called once the env, its simulator and the
-policy are built, just before `eval_policy` starts (tests/bench/test_lerobot_parity.py wraps the policy's
+policy are built, just before `eval_policy` starts (tests/e2e/test_lerobot_parity.py wraps the policy's
 `select_action` there to see what LeRobot's loop feeds it).
 
 Quiet: LeRobot's info logs, transformers' load reports and LeRobot's stdout chatter while building are held back;

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from tlcbench.bench.core.vocab import TRAINED_IMAGE_SIZE
 from tlcbench.bench.tools.perf import Comparison, PerfSetup, alternate, pool_rate
 from tlcbench.policies.libero_contract import synthetic_observation
 from tlcbench.policies.remote.extension import seed_to_wire
@@ -141,8 +142,9 @@ def vlaeval_serving(policy_type: str, checkpoint: Path, tries: int = 3) -> Itera
 
 def _worker_rate(setup: PerfSetup, policy: Any) -> float:
     """Episodes per hour of one in-process worker (its env built and reset first, untimed)."""
-    from tlcbench.bench.engine.executors import InProcessExecutor, Worker
+    from tlcbench.bench.engine.executors import InProcessExecutor
     from tlcbench.bench.engine.registry import SUITES
+    from tlcbench.bench.engine.worker import Worker
 
     specs = setup.specs(policy.identity)
     worker = Worker(policy, SUITES.get(setup.suite))
@@ -228,7 +230,7 @@ def vlaeval_vs_in_process(setup: PerfSetup, name: str, checkpoint: Path) -> Comp
     )  # fmt: skip
 
 
-def request_overhead(size: int = 224, requests: int = 50) -> dict[str, float]:
+def request_overhead(size: int = TRAINED_IMAGE_SIZE, requests: int = 50) -> dict[str, float]:
     """Median milliseconds of one openpi LIBERO request of two size x size images: encoding it, decoding it, and
     its round trip to a served `zero` policy (which acts without looking: the wire and the server alone)."""
     from tlcbench.policies.remote.connection import WebsocketLink
@@ -286,8 +288,8 @@ def serve_scaling(
     """`workers` simulator processes each with its own policy, against as many that share one server in each
     of `shared_settings`. The own-policy side is timed once a repeat, beside every shared one (their order
     reversed every other repeat; the inference threads' settings next to it either way)."""
-    from tlcbench.bench.engine.executors import WorkerSetup
     from tlcbench.bench.engine.registry import build_policy
+    from tlcbench.bench.engine.worker import WorkerSetup
 
     local = build_policy(name, str(checkpoint))
     identity = local.identity
@@ -366,8 +368,14 @@ def _synthetic_session(url: str, i: int, image_size: int, counts: list[int], sto
         link.close()
 
 
-def server_load(name: str, checkpoint: Path, sessions: int, settings: tuple[tuple[int, int], ...],
-                seconds: float = 10.0, image_size: int = 224) -> dict[tuple[int, int], float]:  # fmt: skip
+def server_load(
+    name: str,
+    checkpoint: Path,
+    sessions: int,
+    settings: tuple[tuple[int, int], ...],
+    seconds: float = 10.0,
+    image_size: int = TRAINED_IMAGE_SIZE,
+) -> dict[tuple[int, int], float]:
     """Requests per second of one `tlcbench serve` under `sessions` synthetic clients (threads of this process,
     frames sent when the policy reads them), for each (max batch, inference threads) of `settings`."""
     rates: dict[tuple[int, int], float] = {}

@@ -11,6 +11,8 @@ A recipe names the training data, the policies and seeds, the training settings 
 Every mistake (an unknown section or field, a policy that cannot be trained, a LeRobot config field that does not
 exist, a dataset folder that is not there, a suite or group that is not registered) raises `RecipeError` with one
 line that names the file, the field and the valid choices.
+
+One concern in one module: the recipe files' schema, read with an error that names the file, table and field.
 """
 
 from __future__ import annotations

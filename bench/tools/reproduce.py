@@ -18,6 +18,8 @@ result is then bit-identical to an uninterrupted one); a recording starts over. 
 
     stages = plan_stages(load_recipe("smoke"), Path("runs/smoke"))
     run_stages(stages, Path("runs/smoke"), echo=print)
+
+One concern in one module: a recipe's stages run in order, resumable, and the tables they end in.
 """
 
 from __future__ import annotations
