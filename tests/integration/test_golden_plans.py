@@ -13,20 +13,17 @@ import contextlib
 import hashlib
 import json
 import shutil
-import signal
-import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
 
+from tests.support.served import serving
 from tlcbench.bench.cli import app
 
 DATA = Path(__file__).parents[1] / "data"
 GOLDEN = DATA / "golden_plans.json"
-TLCBENCH = str(Path(sys.executable).parent / "tlcbench")
 SERVED = "{served}"  # the URL of a `tlcbench serve --policy random`
 
 PLANS: dict[str, list[str]] = {
@@ -70,19 +67,8 @@ def _summary(lines: list[str]) -> dict[str, object]:
 @contextlib.contextmanager
 def _serving() -> Iterator[str]:
     """`tlcbench serve` of the random policy, as a user starts it; its URL."""
-    process = subprocess.Popen([TLCBENCH, "serve", "--policy", "random", "--port", "0"], stdout=subprocess.PIPE,
-                               stderr=subprocess.DEVNULL, text=True)  # fmt: skip
-    try:
-        url = process.stdout.readline().strip()  # type: ignore[union-attr]
-        assert url.startswith("ws://127.0.0.1:"), f"the server did not come up: {url!r}"
+    with serving("--policy", "random") as (url, _):
         yield url
-    finally:
-        process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
 
 
 @pytest.fixture(scope="module")

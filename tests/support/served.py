@@ -3,10 +3,17 @@ action for action (test_serve.py, test_remote_vlaeval.py)."""
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tests.support.cli import ENV, TLCBENCH
+from tests.support.wrappers import BatchWrapper
 from tlcbench.bench.core.record import TIMING_FIELDS
 from tlcbench.bench.engine.episodes import RunSpec
 from tlcbench.bench.engine.executors import InProcessExecutor
@@ -15,22 +22,16 @@ from tlcbench.bench.engine.worker import Worker
 from tlcbench.policies.base import EndsEpisodes, PerEpisodeFrames, TalksToServer, TaskInfo
 
 
-class ActionSpy:
+class ActionSpy(BatchWrapper):
     """A policy whose actions are noted per episode (by the episode's policy seed)."""
 
     def __init__(self, policy: Any) -> None:
-        self.policy, self.actions = policy, {}
+        super().__init__(policy)
+        self.actions: dict[tuple, list[np.ndarray]] = {}
         self._seeds: dict[int, tuple] = {}  # episode state -> its seed
         self._seed: tuple = ()
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.policy, name)
-
     # Capabilities are declared, not forwarded: the harness checks them on the class (policies.base protocols).
-    @property
-    def batches(self) -> bool:
-        return bool(self.policy.batches)
-
     def episode_needs_frame(self, state: Any, step: int) -> bool:
         if isinstance(self.policy, PerEpisodeFrames):
             return self.policy.episode_needs_frame(state, step)
@@ -91,3 +92,27 @@ def noted_episodes(
 
 def outcome(record: dict) -> dict:
     return {k: v for k, v in record.items() if k not in (*TIMING_FIELDS, "key", "policy", "run_id", "server")}
+
+
+@contextlib.contextmanager
+def serving(*args: str, log: Path | None = None) -> Iterator[tuple[str, subprocess.Popen[str]]]:
+    """`tlcbench serve ARGS` as a user starts it (port 0 unless ARGS give one): its URL and process, stopped with
+    SIGTERM (killed after 15 s) at the end; its stderr appended to `log` when given."""
+    port = () if "--port" in args else ("--port", "0")
+    stderr = log.open("a") if log is not None else subprocess.DEVNULL
+    process = subprocess.Popen([TLCBENCH, "serve", *port, *args], stdout=subprocess.PIPE, stderr=stderr, text=True,
+                               env=ENV)  # fmt: skip
+    try:
+        url = process.stdout.readline().strip()  # type: ignore[union-attr]
+        assert url.startswith("ws://127.0.0.1:"), f"the server did not come up: {url!r}"
+        yield url, process
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        if log is not None:
+            stderr.close()  # type: ignore[union-attr]

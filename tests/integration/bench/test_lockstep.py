@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from tests.support.cli import run_tlcbench
+from tests.support.wrappers import BatchWrapper
 from tlcbench.bench.core.record import TIMING_FIELDS
 from tlcbench.bench.engine.episodes import RunSpec
 from tlcbench.bench.engine.executors import InProcessExecutor
@@ -92,19 +93,12 @@ def test_lockstep_records_equal_one_at_a_time_and_every_episode_is_run(name: str
     assert all(r["policy_s"] > 0 and r["sim_s"] > 0 for r in by_k[4])
 
 
-class _NaNForOne:
+class _NaNForOne(BatchWrapper):
     """A real tiny policy whose second episode gets NaN actions: that episode alone must end as a policy error."""
 
     def __init__(self, policy: Any) -> None:
-        self.policy = policy
+        super().__init__(policy)
         self.begun: list[Any] = []
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.policy, name)
-
-    @property
-    def batches(self) -> bool:  # declared: the harness checks capabilities on the class (BatchPolicy)
-        return bool(self.policy.batches)
 
     def begin_episode(self, seed: Any, task: Any) -> Any:
         state = self.policy.begin_episode(seed, task)
@@ -126,24 +120,12 @@ def test_a_non_finite_action_ends_only_its_own_episode(tiny_encoders: TinyEncode
     assert statuses == [("ok", None, STEPS), ("error", "policy: non-finite action", 0), ("ok", None, STEPS)]
 
 
-class _FrameFault:
+class _FrameFault(BatchWrapper):
     """A real tiny policy whose `needs_frame` raises at one step of every episode."""
 
     def __init__(self, policy: Any, step: int) -> None:
-        self.policy, self.step = policy, step
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.policy, name)
-
-    @property
-    def batches(self) -> bool:  # declared: the harness checks capabilities on the class (BatchPolicy)
-        return bool(self.policy.batches)
-
-    def begin_episode(self, seed: Any, task: Any) -> Any:
-        return self.policy.begin_episode(seed, task)
-
-    def act_batch(self, states: list, observations: list, instructions: list) -> list[np.ndarray]:
-        return self.policy.act_batch(states, observations, instructions)
+        super().__init__(policy)
+        self.step = step
 
     def needs_frame(self, step: int) -> bool:
         if step == self.step:
@@ -209,24 +191,15 @@ def test_envs_per_worker_through_the_cli_with_a_pool_and_refused_where_a_policy_
 # -- Faults inside a lockstep chunk: each episode's record is the one it gets at K = 1 --
 
 
-class _Spied:
+class _Spied(BatchWrapper):
     """A real tiny policy that notes each episode's actions (by instruction: one episode per task) and raises a
     policy error for the episode of `faulty` once it has taken `after` steps. `reset`/`act` are the K = 1 path."""
 
     def __init__(self, policy: Any, faulty: str, after: int) -> None:
-        self.policy, self.faulty, self.after = policy, faulty, after
+        super().__init__(policy)
+        self.faulty, self.after = faulty, after
         self.actions: dict[str, list[np.ndarray]] = {}
         self._state: Any = None
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.policy, name)
-
-    @property
-    def batches(self) -> bool:  # declared: the harness checks capabilities on the class (BatchPolicy)
-        return bool(self.policy.batches)
-
-    def begin_episode(self, seed: Any, task: Any) -> Any:
-        return self.policy.begin_episode(seed, task)
 
     def reset(self, seed: Any, task: Any) -> None:
         self._state = self.begin_episode(seed, task)

@@ -27,7 +27,7 @@ import pytest
 from typer.testing import CliRunner
 
 from tests.support.cli import ENV, TLCBENCH, stored_records
-from tests.support.served import noted_episodes, outcome
+from tests.support.served import noted_episodes, outcome, serving
 from tlcbench.bench.cli import app
 from tlcbench.bench.engine.registry import POLICIES
 from tlcbench.bench.serving.model import ServedModel
@@ -59,23 +59,9 @@ def checkpoint(tiny_encoders: TinyEncoders, tmp_path_factory: pytest.TempPathFac
 @contextlib.contextmanager
 def _serving(checkpoint: Path, *args: str, port: int = 0, log: Path | None = None) -> Iterator[tuple[str, Any]]:
     """`tlcbench serve` of the tiny checkpoint as a user starts it; its URL and process."""
-    command = [TLCBENCH, "serve", "--policy", "multi_task_dit", "--checkpoint", str(checkpoint), "--port", str(port)]
-    stderr = log.open("a") if log is not None else subprocess.DEVNULL
-    process = subprocess.Popen([*command, *args], stdout=subprocess.PIPE, stderr=stderr, text=True, env=ENV)
-    try:
-        url = process.stdout.readline().strip()  # type: ignore[union-attr]
-        assert url.startswith("ws://127.0.0.1:"), f"the server did not come up: {url!r}"
-        yield url, process
-    finally:
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-            try:
-                process.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
-        if log is not None:
-            stderr.close()  # type: ignore[union-attr]
+    with serving("--policy", "multi_task_dit", "--checkpoint", str(checkpoint), "--port", str(port), *args,
+                 log=log) as served:  # fmt: skip
+        yield served
 
 
 @pytest.fixture(scope="module")
