@@ -17,8 +17,8 @@ import numpy as np
 from tlcbench.bench.core.record import CHANGE_KEY, STATUS_OK, EpisodeRecord
 from tlcbench.bench.engine.change import ChangeMeter, FirstLook
 from tlcbench.bench.engine.episodes import EpisodeSpec
-from tlcbench.bench.engine.faults import NonFiniteActionError, error_kind
-from tlcbench.bench.engine.records import attach_film, base_record, describe, mark_error
+from tlcbench.bench.engine.faults import NonFiniteActionError, describe, error_kind
+from tlcbench.bench.engine.records import attach_film, base_record, mark_error
 from tlcbench.bench.engine.videos import EpisodeFilm
 
 __all__ = ["EpisodeEnv", "EpisodeRun"]

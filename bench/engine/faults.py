@@ -38,6 +38,7 @@ __all__ = [
     "EpisodeQueue",
     "NonFiniteActionError",
     "RetryingExecutor",
+    "describe",
     "error_kind",
     "error_message",
     "is_infrastructure_error",
@@ -76,12 +77,13 @@ def error_kind(exc: BaseException, *, by_policy: bool) -> ErrorKind:
 
 def error_message(exc: BaseException | str, kind: ErrorKind) -> str:
     """The record's `error`: the exception named, after the prefix that says its kind to a reader."""
-    text = exc if isinstance(exc, str) else str(exc) if isinstance(exc, NonFiniteActionError) else _describe(exc)
+    text = exc if isinstance(exc, str) else str(exc) if isinstance(exc, NonFiniteActionError) else describe(exc)
     prefix = {"policy": POLICY_ERROR_PREFIX, "oom": OUT_OF_MEMORY_PREFIX, "timeout": TIMEOUT_PREFIX}.get(kind, "")
     return text if text.startswith(prefix) else prefix + text
 
 
-def _describe(exc: BaseException) -> str:
+def describe(exc: BaseException) -> str:
+    """An exception as records name it: `Type: message`."""
     return f"{type(exc).__name__}: {exc}"
 
 

@@ -192,8 +192,6 @@ def plan_spec(r: RunRequest, *, flag: Flag = cli_flag) -> SpecPlan:
     suite_name = r.suite or preset.get("suite")
     if suite_name is None:
         raise UsageError(f"missing option {flag('suite')} (see `tlcbench list suites`)")
-    if isinstance(r.episodes, int):
-        _check_ranges(r, r.episodes, flag)
     task_ids = parse_task_ids(r.tasks, flag) if r.tasks is not None else None
     choices, levels = _perturbations(r, flag)
     suite = SUITES.get(suite_name)

@@ -17,19 +17,14 @@ from typing import Any
 
 from tlcbench.bench.core.record import STATUS_ERROR, STATUS_OK, EpisodeRecord, ErrorKind
 from tlcbench.bench.engine.episodes import EpisodeSpec
-from tlcbench.bench.engine.faults import error_message
+from tlcbench.bench.engine.faults import describe, error_message
 from tlcbench.bench.engine.videos import MEDIA_KEY, EpisodeFilm
 from tlcbench.policies.base import ServerInfo, TalksToServer
 
-__all__ = ["SERVER_METADATA_MAX_CHARS", "attach_film", "base_record", "describe", "error_record", "mark_error",
-           "note_server"]  # fmt: skip
+__all__ = ["SERVER_METADATA_MAX_CHARS", "attach_film", "base_record", "error_record", "mark_error", "note_server"]
 
 # Server metadata larger than this (as JSON) stays in the manifest only, not in every record.
 SERVER_METADATA_MAX_CHARS = 4096
-
-
-def describe(exc: BaseException) -> str:
-    return f"{type(exc).__name__}: {exc}"
 
 
 def base_record(spec: EpisodeSpec) -> EpisodeRecord:

@@ -15,6 +15,8 @@ serve:  N worker processes, each with its own policy, against N workers that loa
 Every server here is a process on loopback, as a user starts it (`tlcbench serve`, or vla-eval's bridge); the
 simulators are the harness's own workers.
 Rates are steady-state ones (`perf.steady_rate`: after every worker's first episode).
+
+One concern in one module: what serving a policy costs against having it in process, measured side by side.
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ CLI_NAMES = {"assets": "liberoplus_assets"}
 def _request_defaults() -> dict[str, Any]:
     fields = {f.name: f.default for f in dataclasses.fields(RunRequest) if f.default is not dataclasses.MISSING}
     benchmark = {f.name: f.default for f in dataclasses.fields(BenchmarkOptions)}
-    return {k: v for k, v in fields.items()} | benchmark
+    return fields | benchmark
 
 
 def _cli_defaults() -> dict[str, Any]:
